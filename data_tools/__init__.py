@@ -1,0 +1,1 @@
+"""Dataset production: simulate, import, annotate, QA, split, export (``usseg-data``)."""

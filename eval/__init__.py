@@ -1,0 +1,1 @@
+"""Evaluation: segmentation benchmark and the closed-loop robotic scan (``usseg-eval``)."""

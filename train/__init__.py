@@ -1,0 +1,1 @@
+"""Training and export of the GroupNorm U-Net (``usseg-train``, ``usseg-export``)."""

@@ -1,0 +1,8 @@
+"""``usseg-train``: not yet available (see the training issue)."""
+
+import sys
+
+
+def main(argv=None) -> int:
+    print("usseg-train: not yet available", file=sys.stderr)
+    raise SystemExit(1)

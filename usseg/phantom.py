@@ -1,0 +1,218 @@
+"""The 3D scene the simulator images: a gelatin phantom with vessels.
+
+Phantom frame {w}: x, y horizontal, z up, millimetres. The contact surface's
+highest point is z = 0 and the tissue lies below it (z < 0). The paper's
+phantom is gelatin (175 g/L) with 3-5 g/L paper pulp as scatterers; its
+texture is modelled as fully developed speckle whose local echogenicity varies
+slowly (uneven pulp density) with sparse bright clumps (pulp flocs). Vessels are
+tubes around a polyline centreline with an anechoic, fluid-filled lumen and an
+echogenic wall; air bubbles (strong reflectors) cast shadows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FlatSurface:
+    """A flat gel surface at z = 0 (the paper's phantoms)."""
+
+    kind: str = "flat"
+
+    def height_mm(self, x_mm, y_mm):
+        return np.zeros_like(np.asarray(x_mm, dtype=float) + np.asarray(y_mm, dtype=float))
+
+    def normal(self, x_mm, y_mm) -> np.ndarray:
+        """Outward unit normal (pointing out of the tissue)."""
+        return np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class CylinderSurface:
+    """A forearm- or arm-like cylinder with its axis along y, top at z = 0."""
+
+    radius_mm: float = 40.0
+    kind: str = "cylinder"
+
+    def height_mm(self, x_mm, y_mm):
+        x = np.asarray(x_mm, dtype=float) + 0.0 * np.asarray(y_mm, dtype=float)
+        r = self.radius_mm
+        inside = np.clip(r * r - x * x, 0.0, None)
+        return np.sqrt(inside) - r
+
+    def normal(self, x_mm, y_mm) -> np.ndarray:
+        z = float(self.height_mm(x_mm, y_mm))
+        n = np.array([float(x_mm), 0.0, z + self.radius_mm])
+        return n / np.linalg.norm(n)
+
+
+@dataclass(frozen=True)
+class TissueParams:
+    """Acoustic and mechanical properties of the gel (defaults: gelatin + 4 g/L pulp)."""
+
+    pulp_g_per_l: float = 4.0  # paper: 3-5 g/L; sets clump density and texture
+    attenuation_db_cm_mhz: float = 0.5
+    density_variation: float = 0.25  # std of the slowly varying log-echogenicity (nepers)
+    variation_scale_mm: float = 4.0  # correlation length of that variation
+    clump_size_mm: float = 0.45  # pulp floc size (lattice cell of the clump field)
+    clump_gain: float = 4.0  # amplitude of a floc relative to the diffuse speckle
+    lumen_echogenicity: float = 0.02  # blood-mimicking fluid / water: -34 dB of the gel
+    contact_stiffness_n_per_mm: float = 2.0  # probe force -> surface indentation
+    compression_depth_mm: float = 30.0  # depth over which indentation decays to zero
+
+    @property
+    def clump_probability(self) -> float:
+        """Chance that one floc cell holds a floc; more pulp, more flocs."""
+        return float(np.clip(0.012 * self.pulp_g_per_l, 0.0, 0.2))
+
+
+@dataclass(frozen=True)
+class Reflector:
+    """A small strong reflector (an air bubble): bright echo on top, shadow below."""
+
+    center_mm: tuple[float, float, float]
+    radius_mm: float = 0.8
+    reflectivity: float = 0.9
+
+
+@dataclass(frozen=True)
+class Vessel:
+    """A tube around a polyline centreline with per-point lumen radius."""
+
+    centerline_mm: tuple  # ((x, y, z), ...) at least 2 points
+    radius_mm: tuple  # one radius per centreline point
+    wall_thickness_mm: float = 0.8
+    wall_echogenicity: float = 3.0  # diffuse wall backscatter relative to the gel
+    wall_reflectivity: float = 0.12  # specular amplitude reflection (latex/gel: 0.02-0.2)
+    compliance: float = 1.0  # how easily it flattens under probe pressure (veins > 1)
+    name: str = "vessel"
+    is_target: bool = True
+
+    def __post_init__(self):
+        c = np.asarray(self.centerline_mm, dtype=float)
+        r = np.asarray(self.radius_mm, dtype=float)
+        if c.ndim != 2 or c.shape[1] != 3 or len(c) < 2:
+            raise ValueError("centerline_mm must be a sequence of at least two (x, y, z) points")
+        if r.shape != (len(c),):
+            raise ValueError(f"radius_mm needs one value per centreline point ({len(c)}), got {r.shape}")
+        if np.any(r <= 0):
+            raise ValueError("vessel radius must be > 0 mm")
+
+    # -- constructors ---------------------------------------------------------------
+    @classmethod
+    def straight(cls, start_mm, end_mm, radius_mm: float, n_points: int = 2, **kw) -> "Vessel":
+        t = np.linspace(0.0, 1.0, n_points)[:, None]
+        pts = (1 - t) * np.asarray(start_mm, float) + t * np.asarray(end_mm, float)
+        return cls(_tup(pts), tuple([float(radius_mm)] * n_points), **kw)
+
+    @classmethod
+    def curved(
+        cls, start_mm, direction, length_mm: float, radius_mm: float, amplitude_mm: float = 8.0,
+        wavelength_mm: float = 120.0, step_mm: float = 1.0, **kw,
+    ) -> "Vessel":
+        """A sinuous vessel: lateral sine deviation in the horizontal plane."""
+        d = np.asarray(direction, float)
+        d = d / np.linalg.norm(d)
+        side = np.cross([0.0, 0.0, 1.0], d)
+        side = side / np.linalg.norm(side)
+        s = np.arange(0.0, length_mm + 1e-9, step_mm)
+        pts = np.asarray(start_mm, float) + s[:, None] * d + (amplitude_mm * np.sin(2 * np.pi * s / wavelength_mm))[:, None] * side
+        return cls(_tup(pts), tuple([float(radius_mm)] * len(s)), **kw)
+
+    def with_aneurysm(self, center_fraction: float = 0.5, length_mm: float = 20.0, factor: float = 2.0) -> "Vessel":
+        """Radius bulging smoothly to ``factor`` x over ``length_mm`` (cosine profile)."""
+        c = np.asarray(self.centerline_mm, float)
+        s = self.arclength_mm
+        if len(c) < 16:  # resample so the bulge is resolved
+            s_new = np.linspace(0.0, s[-1], max(16, int(s[-1] / 0.5) + 1))
+            c = np.column_stack([np.interp(s_new, s, c[:, k]) for k in range(3)])
+            r = np.interp(s_new, s, np.asarray(self.radius_mm, float))
+            s = s_new
+        else:
+            r = np.asarray(self.radius_mm, float)
+        s0 = center_fraction * s[-1]
+        u = np.clip((s - s0) / (length_mm / 2.0), -1.0, 1.0)
+        bump = 0.5 * (1.0 + np.cos(np.pi * u))
+        r = r * (1.0 + (factor - 1.0) * bump)
+        from dataclasses import replace
+
+        return replace(self, centerline_mm=_tup(c), radius_mm=tuple(float(x) for x in r))
+
+    # -- geometry ---------------------------------------------------------------------
+    @property
+    def points(self) -> np.ndarray:
+        return np.asarray(self.centerline_mm, float)
+
+    @property
+    def radii(self) -> np.ndarray:
+        return np.asarray(self.radius_mm, float)
+
+    @property
+    def arclength_mm(self) -> np.ndarray:
+        p = self.points
+        return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+
+    def closest(self, points_mm: np.ndarray):
+        """For (N, 3) points: distance to the centreline, arclength, radius and unit
+        tangent at the closest point. Used for ground truth (e_or, e_ra)."""
+        P = np.atleast_2d(np.asarray(points_mm, float))
+        A, B = self.points[:-1], self.points[1:]
+        AB = B - A
+        L2 = np.maximum(np.einsum("ij,ij->i", AB, AB), 1e-12)
+        t = np.clip(np.einsum("nij,ij->ni", P[:, None, :] - A[None], AB) / L2, 0.0, 1.0)
+        Q = A[None] + t[..., None] * AB[None]
+        d2 = np.einsum("nij,nij->ni", P[:, None, :] - Q, P[:, None, :] - Q)
+        k = np.argmin(d2, axis=1)
+        tk = t[np.arange(len(P)), k]
+        s_cum = self.arclength_mm
+        seg_len = np.sqrt(L2)
+        s = s_cum[k] + tk * seg_len[k]
+        r = self.radii[k] * (1 - tk) + self.radii[k + 1] * tk
+        tangent = AB[k] / seg_len[k][:, None]
+        return np.sqrt(d2[np.arange(len(P)), k]), s, r, tangent
+
+    def point_at(self, s_mm: float) -> np.ndarray:
+        s = self.arclength_mm
+        return np.array([np.interp(s_mm, s, self.points[:, k]) for k in range(3)])
+
+    def tangent_at(self, s_mm: float) -> np.ndarray:
+        s = self.arclength_mm
+        k = int(np.clip(np.searchsorted(s, s_mm) - 1, 0, len(s) - 2))
+        d = self.points[k + 1] - self.points[k]
+        return d / np.linalg.norm(d)
+
+    def radius_at(self, s_mm: float) -> float:
+        return float(np.interp(s_mm, self.arclength_mm, self.radii))
+
+
+@dataclass(frozen=True)
+class Phantom:
+    """Surface + tissue + vessels + reflectors, with a seed that freezes the speckle."""
+
+    vessels: tuple = ()
+    surface: object = field(default_factory=FlatSurface)
+    tissue: TissueParams = field(default_factory=TissueParams)
+    reflectors: tuple = ()
+    seed: int = 0
+    half_size_mm: tuple = (60.0, 150.0)  # |x|, |y| extent of the gel block
+    bottom_mm: float = -70.0  # the block's floor
+
+    @classmethod
+    def paper(cls, radius_mm: float = 7.5, depth_mm: float = 18.0, length_mm: float = 200.0, seed: int = 0, **kw) -> "Phantom":
+        """One straight vessel along y at ``depth_mm`` below the flat surface."""
+        v = Vessel.straight((0.0, -length_mm / 2, -depth_mm), (0.0, length_mm / 2, -depth_mm), radius_mm, name="target")
+        return cls(vessels=(v,), seed=seed, **kw)
+
+    @property
+    def targets(self) -> tuple:
+        return tuple(v for v in self.vessels if v.is_target)
+
+    def surface_height_mm(self, x_mm, y_mm):
+        return self.surface.height_mm(x_mm, y_mm)
+
+
+def _tup(a: np.ndarray) -> tuple:
+    return tuple(tuple(float(x) for x in row) for row in np.asarray(a))
