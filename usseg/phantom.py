@@ -59,7 +59,7 @@ class TissueParams:
     variation_scale_mm: float = 4.0  # correlation length of that variation
     clump_size_mm: float = 0.45  # pulp floc size (lattice cell of the clump field)
     clump_gain: float = 4.0  # amplitude of a floc relative to the diffuse speckle
-    lumen_echogenicity: float = 0.02  # blood-mimicking fluid / water: -34 dB of the gel
+    lumen_echogenicity: float = 0.006  # water / blood-mimicking fluid clutter: -44 dB of the gel
     contact_stiffness_n_per_mm: float = 2.0  # probe force -> surface indentation
     compression_depth_mm: float = 30.0  # depth over which indentation decays to zero
 

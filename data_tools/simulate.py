@@ -1,0 +1,402 @@
+"""``usseg-data simulate``: phantom sweeps rendered into a usseg dataset.
+
+Every sweep is planned from ``(seed, sweep index)`` alone, so the output is the
+same whatever the worker count or sharding, and a killed run re-run with the
+same command renders only the frames that are missing (each frame is written
+atomically, image first and mask last).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from usseg.atomic import atomic_write_json, atomic_write_png
+from usseg.cli_util import UsageError, parse_choices, parse_range
+from usseg.dataset import (
+    DatasetError,
+    MANIFEST_NAME,
+    frame_complete,
+    read_manifest,
+    write_frame,
+    write_manifest,
+)
+from usseg.geometry import axis_angle_matrix, make_transform, probe_rotation
+from usseg.phantom import CylinderSurface, FlatSurface, Phantom, Reflector, TissueParams, Vessel
+from usseg.settings import AcquisitionSettings, SettingsError
+from usseg.simulator import Simulator, grey_mapping
+
+CONFIG_NAME = "generator.json"
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Ranges (lo, hi) are drawn uniformly per sweep; lo == hi pins the value."""
+
+    n: int = 1000
+    seed: int = 0
+    frames_per_sweep: int = 40
+    sweep_length_mm: float = 60.0
+    frequency_mhz: tuple = (6.0, 8.5)
+    dynamic_range_db: tuple = (70.0, 95.0)
+    depth_mm: tuple = (35.0, 45.0)
+    focus_mm: tuple = (12.0, 28.0)
+    gain_db: tuple = (-8.0, 8.0)
+    radius_mm: tuple = (4.0, 7.5)  # choices, unless radius_is_range
+    radius_is_range: bool = False
+    tilt_deg: tuple = (0.0, 30.0)  # orientation error of the image plane to the vessel
+    force_n: tuple = (1.0, 15.0)
+    no_vessel: bool = False  # homogeneous phantom (speckle checks)
+    no_vessel_rate: float = 0.05  # frames with the vessel out of view
+    distractor_rate: float = 0.3  # sweeps with a second (vein) vessel
+    surface: str = "mixed"  # flat | cylinder | mixed
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+
+def _u(rng, lohi) -> float:
+    lo, hi = lohi
+    return float(lo if lo == hi else rng.uniform(lo, hi))
+
+
+def _smooth_walk(rng, n: int, lo: float, hi: float, knots: int = 4) -> np.ndarray:
+    """A smooth random curve in [lo, hi] over n frames (cubic through random knots)."""
+    if lo == hi or n == 1:
+        return np.full(n, lo)
+    xk = np.linspace(0, n - 1, knots)
+    yk = rng.uniform(lo, hi, knots)
+    from scipy.interpolate import CubicSpline
+
+    return np.clip(CubicSpline(xk, yk, bc_type="natural")(np.arange(n)), lo, hi)
+
+
+def check_config(cfg: SimConfig) -> None:
+    """Reject impossible settings up front, with what to change."""
+    if cfg.n <= 0:
+        raise UsageError(f"--n {cfg.n}: must be at least 1")
+    for lo_name, val in (("frequency", cfg.frequency_mhz), ("dynamic range", cfg.dynamic_range_db), ("depth", cfg.depth_mm)):
+        pass
+    corners = [
+        AcquisitionSettings(frequency_mhz=f, dynamic_range_db=d, depth_mm=z, focus_mm=fc, gain_db=g)
+        for f in cfg.frequency_mhz for d in cfg.dynamic_range_db for z in cfg.depth_mm
+        for fc in cfg.focus_mm for g in cfg.gain_db
+    ]
+    for s in corners:
+        try:
+            s.validate()
+        except SettingsError as e:
+            raise UsageError(f"setting out of range: {e}") from None
+    if not cfg.no_vessel:
+        rmax = max(cfg.radius_mm)
+        if min(cfg.radius_mm) <= 0:
+            raise UsageError("--radius-mm: radii must be > 0 mm")
+        if 2 * rmax + 6.0 > min(cfg.depth_mm):
+            raise UsageError(
+                f"--radius-mm {rmax}: a vessel of this radius does not fit in a {min(cfg.depth_mm)} mm deep image; "
+                "use a smaller radius or a larger --depth-mm"
+            )
+    if not (0 <= cfg.no_vessel_rate <= 1):
+        raise UsageError("--no-vessel-rate must be within 0..1")
+    if not (0 <= min(cfg.tilt_deg) and max(cfg.tilt_deg) < 80):
+        raise UsageError("--tilt-deg must be within 0..80 degrees")
+    if min(cfg.force_n) < 0 or max(cfg.force_n) > 25:
+        raise UsageError("--force-n must be within 0..25 N (the robot's safety limit)")
+
+
+def plan_sweep(cfg: SimConfig, sweep: int):
+    """Phantom, settings and per-frame probe poses of one sweep (deterministic)."""
+    rng = np.random.default_rng([cfg.seed, sweep, 17])
+    settings = AcquisitionSettings(
+        frequency_mhz=round(_u(rng, cfg.frequency_mhz), 3),
+        dynamic_range_db=round(_u(rng, cfg.dynamic_range_db), 2),
+        depth_mm=round(_u(rng, cfg.depth_mm), 2),
+        gain_db=round(_u(rng, cfg.gain_db), 2),
+        focus_mm=0.0,
+    )
+    focus = min(_u(rng, cfg.focus_mm), settings.depth_mm - 1.0)
+    settings = settings.with_(focus_mm=round(focus, 2))
+    tissue = TissueParams(
+        pulp_g_per_l=rng.uniform(3.0, 5.0),
+        attenuation_db_cm_mhz=rng.uniform(0.3, 0.7),
+        density_variation=rng.uniform(0.1, 0.35),
+        contact_stiffness_n_per_mm=rng.uniform(2.0, 4.0),
+    )
+    if cfg.surface == "cylinder" or (cfg.surface == "mixed" and rng.uniform() < 0.25):
+        surface = CylinderSurface(radius_mm=float(rng.uniform(35.0, 60.0)))
+    else:
+        surface = FlatSurface()
+    vessels, radius = [], 0.0
+    if not cfg.no_vessel:
+        if cfg.radius_is_range:
+            radius = _u(rng, cfg.radius_mm)
+        else:
+            radius = float(rng.choice(np.asarray(cfg.radius_mm)))
+        depth_c = rng.uniform(radius + 3.0, min(settings.depth_mm - radius - 3.0, radius + 22.0))
+        L = cfg.sweep_length_mm + 80.0
+        start = np.array([0.0, -L / 2, -depth_c])
+        kind = rng.choice(["straight", "curved", "aneurysm"], p=[0.6, 0.25, 0.15])
+        if kind == "curved":
+            v = Vessel.curved(start, (0, 1, 0), L, radius, amplitude_mm=rng.uniform(2, 6), wavelength_mm=rng.uniform(80, 160),
+                              name="target", wall_thickness_mm=rng.uniform(0.5, 1.2))
+        else:
+            v = Vessel.straight(start, start + (0, L, 0), radius, name="target", wall_thickness_mm=rng.uniform(0.5, 1.2))
+            if kind == "aneurysm":
+                v = v.with_aneurysm(rng.uniform(0.4, 0.6), rng.uniform(15, 30), rng.uniform(1.3, 1.8))
+        vessels.append(v)
+        if rng.uniform() < cfg.distractor_rate:
+            r2 = rng.uniform(2.0, 5.0)
+            side = rng.choice([-1, 1]) * (radius + r2 + rng.uniform(2.0, 8.0))
+            z2 = -float(np.clip(depth_c + rng.uniform(-4, 4), r2 + 2, settings.depth_mm - r2 - 2))
+            vessels.append(Vessel.straight((side, -L / 2, z2), (side, L / 2, z2), r2, name="distractor", is_target=False,
+                                           compliance=3.0, wall_thickness_mm=0.3, wall_echogenicity=1.5))
+    reflectors = tuple(
+        Reflector((float(rng.uniform(-15, 15)), float(rng.uniform(-60, 60)), -float(rng.uniform(3, 30))), float(rng.uniform(0.3, 1.0)))
+        for _ in range(int(rng.integers(0, 3)))
+    )
+    phantom = Phantom(vessels=tuple(vessels), surface=surface, tissue=tissue, reflectors=reflectors,
+                      seed=int(rng.integers(0, 2**31 - 1)))
+    n = cfg.frames_per_sweep
+    y = np.linspace(-cfg.sweep_length_mm / 2, cfg.sweep_length_mm / 2, n) * (1 if rng.uniform() < 0.5 else -1)
+    yaw = np.radians(_smooth_walk(rng, n, *cfg.tilt_deg)) * rng.choice([-1, 1])
+    rock = np.radians(_smooth_walk(rng, n, -8.0, 8.0))  # rocking about the array axis
+    lat = _smooth_walk(rng, n, -6.0, 6.0)
+    force = _smooth_walk(rng, n, *cfg.force_n)
+    absent = rng.uniform(size=n) < cfg.no_vessel_rate
+    frames = []
+    for i in range(n):
+        x = lat[i] + (rng.choice([-1, 1]) * rng.uniform(radius + 20, radius + 26) if absent[i] else 0.0)
+        if vessels:
+            # follow the (possibly curved) vessel laterally
+            d, s, r, tan = vessels[0].closest(np.array([[x, y[i], vessels[0].points[0, 2]]]))
+            x = x + (vessels[0].point_at(float(s[0]))[0] if not absent[i] else 0.0)
+        # probe upright on the local surface normal, yawed off the vessel, rocked
+        n_out = surface.normal(x, y[i])
+        Rz = axis_angle_matrix(n_out, yaw[i])
+        R = Rz @ probe_rotation([0, 1, 0], -n_out)
+        R = R @ axis_angle_matrix([1, 0, 0], rock[i])
+        indent = force[i] / tissue.contact_stiffness_n_per_mm
+        top = float(surface.height_mm(x, y[i]))
+        T = make_transform(R, np.array([x, y[i], top]) - indent * n_out)
+        frames.append({"T": T, "force_n": float(force[i]), "indent_mm": float(indent), "absent": bool(absent[i])})
+    return phantom, settings, frames, radius
+
+
+def _split_of(cfg: SimConfig, sweep: int) -> str:
+    return "val" if np.random.default_rng([cfg.seed, sweep, 99]).uniform() < 0.1 else "train"
+
+
+def _render_sweep(args):
+    cfg, out, sweep, n_frames = args
+    phantom, settings, frames, radius = plan_sweep(cfg, sweep)
+    sim = Simulator(phantom)
+    rows = []
+    geom = settings.geometry()
+    for i, fr in enumerate(frames[:n_frames]):
+        name = f"s{sweep:05d}_f{i:03d}"
+        frame = None
+        if not frame_complete(out, name):
+            frame = sim.render(fr["T"], settings, noise_seed=sweep * 1000 + i)
+            write_frame(out, name, frame.image, frame.mask)
+            has = bool(frame.mask.any())
+        else:
+            has = bool(cv2.imread(str(out / "masks" / f"{name}.png"), cv2.IMREAD_GRAYSCALE).any())
+        tilt = None
+        r_plane = None
+        if phantom.targets:
+            v = phantom.targets[0]
+            _, s, r, tan = v.closest(fr["T"][:3, 3][None] + fr["T"][:3, 2][None] * 15.0)
+            normal = fr["T"][:3, 1]
+            tilt = float(np.degrees(np.arccos(np.clip(abs(normal @ tan[0]), 0, 1))))
+            r_plane = float(r[0])
+        rows.append({
+            "name": name,
+            "sweep_id": f"sweep{sweep:05d}",
+            "frame_index": i,
+            "split": _split_of(cfg, sweep),
+            "has_vessel": has,
+            "vessel_radius_mm": r_plane,
+            "tilt_deg": tilt,
+            "force_n": round(fr["force_n"], 3),
+            "indentation_mm": round(fr["indent_mm"], 3),
+            "pixel_spacing_mm": list(geom.pixel_spacing_mm),
+            **{k: v for k, v in settings.to_dict().items() if k not in ("width_px", "height_px")},
+            "probe_pose": np.round(fr["T"], 5).tolist(),
+            "phantom_seed": phantom.seed,
+            "surface": phantom.surface.kind,
+            "n_vessels": len(phantom.vessels),
+            "attenuation_db_cm_mhz": round(phantom.tissue.attenuation_db_cm_mhz, 4),
+            "pulp_g_per_l": round(phantom.tissue.pulp_g_per_l, 3),
+        })
+        yield rows[-1], frame is not None
+
+
+def _worker(args):
+    return list(_render_sweep(args))
+
+
+def _sweep_sizes(cfg: SimConfig) -> list[int]:
+    n_sweeps = math.ceil(cfg.n / cfg.frames_per_sweep)
+    sizes = [cfg.frames_per_sweep] * n_sweeps
+    sizes[-1] = cfg.n - cfg.frames_per_sweep * (n_sweeps - 1)
+    return sizes
+
+
+def _prepare_out(out: Path, cfg: SimConfig) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise UsageError(f"--out {out}: cannot write there ({e.strerror}); choose a writable folder") from None
+    try:
+        read_manifest(out)
+    except DatasetError as e:
+        raise UsageError(str(e)) from None
+    cfg_path = out / CONFIG_NAME
+    mine = {"generator": "usseg-data simulate", "config": cfg.to_dict()}
+    if cfg_path.exists():
+        try:
+            old = json.loads(cfg_path.read_text())
+        except json.JSONDecodeError:
+            raise UsageError(f"{cfg_path}: truncated or corrupt generator record; delete it (frames are kept) and re-run") from None
+        if old != mine:
+            raise UsageError(
+                f"{out} already holds a dataset simulated with other settings ({cfg_path}); use another --out or the same command"
+            )
+    else:
+        atomic_write_json(cfg_path, mine)
+
+
+def contact_sheet(out: Path, rows: list[dict], n: int = 16, seed: int = 0) -> Path:
+    """PNG grid of sample frames with the mask outline in colour."""
+    rng = np.random.default_rng(seed)
+    pick = sorted(rng.choice(len(rows), size=min(n, len(rows)), replace=False))
+    tiles = []
+    for k in pick:
+        name = rows[k]["name"]
+        img = cv2.imread(str(out / "images" / f"{name}.png"), cv2.IMREAD_GRAYSCALE)
+        msk = cv2.imread(str(out / "masks" / f"{name}.png"), cv2.IMREAD_GRAYSCALE)
+        rgb = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        cnts, _ = cv2.findContours((msk > 0).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(rgb, cnts, -1, (0, 220, 0), 1)
+        cv2.putText(rgb, name, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(rgb)
+    while len(tiles) % 4:
+        tiles.append(np.zeros_like(tiles[0]))
+    grid = np.vstack([np.hstack(tiles[i:i + 4]) for i in range(0, len(tiles), 4)])
+    path = out / "contact_sheet.png"
+    atomic_write_png(path, grid)
+    return path
+
+
+def run(cfg: SimConfig, out: Path, workers: int = 1, shard: tuple[int, int] = (1, 1), progress: bool = True) -> dict | None:
+    check_config(cfg)
+    k, n_sh = shard
+    _prepare_out(out, cfg)
+    sizes = _sweep_sizes(cfg)
+    mine = [s for s in range(len(sizes)) if s % n_sh == k - 1]
+    jobs = [(cfg, out, s, sizes[s]) for s in mine]
+    rows: list[dict] = []
+    total = sum(sizes[s] for s in mine)
+    bar = tqdm(total=total, desc=f"simulate {out.name}" + (f" shard {k}/{n_sh}" if n_sh > 1 else ""), unit="frame",
+               disable=not progress, file=sys.stderr)
+    if workers > 1 and len(jobs) > 1:
+        ctx = mp.get_context("spawn" if sys.platform == "darwin" else "fork")
+        with ctx.Pool(workers) as pool:
+            for res in pool.imap_unordered(_worker, jobs):
+                rows.extend(r for r, _ in res)
+                bar.update(len(res))
+    else:
+        for job in jobs:
+            for r, _ in _render_sweep(job):
+                rows.append(r)
+                bar.update(1)
+    bar.close()
+    info = {
+        "image_size": [256, 256],
+        "pixel_spacing_mm": None,  # varies with depth: see each frame's pixel_spacing_mm (lateral, axial)
+        "generator": {"name": "usseg-data simulate", "config": cfg.to_dict()},
+        "grey_mapping": grey_mapping(AcquisitionSettings()),
+        "splits": {"by": "sweep", "val_fraction": 0.1, "seed": cfg.seed},
+    }
+    if n_sh > 1:
+        shard_dir = out / "shards"
+        atomic_write_json(shard_dir / f"shard-{k}-of-{n_sh}.json", rows)
+        have = sorted(shard_dir.glob(f"shard-*-of-{n_sh}.json"))
+        if len(have) < n_sh:
+            print(f"shard {k}/{n_sh} done; the manifest is written when all {n_sh} shards have finished", file=sys.stderr)
+            return None
+        rows = [r for p in have for r in json.loads(p.read_text())]
+    manifest = write_manifest(out, info, rows)
+    if rows:
+        contact_sheet(out, rows, seed=cfg.seed)
+    return manifest
+
+
+def _shard(text: str) -> tuple[int, int]:
+    try:
+        k, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--shard {text!r}: expected K/N, e.g. 1/4") from None
+    if not (n >= 1 and 1 <= k <= n):
+        raise argparse.ArgumentTypeError(f"--shard {text!r}: K must be within 1..N (e.g. 1/4 .. 4/4)")
+    return k, n
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("simulate", help="render phantom sweeps into a dataset",
+                       description="Render phantom sweeps into a dataset. A value pins a setting; A:B draws it per sweep.")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--n", type=int, default=1000, help="number of frames")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--shard", type=_shard, default=(1, 1), help="K/N: render every N-th sweep starting at K")
+    p.add_argument("--frames-per-sweep", type=int, default=40)
+    p.add_argument("--frequency-mhz", type=lambda s: parse_range(s, "frequency-mhz"), default=(6.0, 8.5))
+    p.add_argument("--dynamic-range-db", type=lambda s: parse_range(s, "dynamic-range-db"), default=(70.0, 95.0))
+    p.add_argument("--depth-mm", type=lambda s: parse_range(s, "depth-mm"), default=(35.0, 45.0))
+    p.add_argument("--focus-mm", type=lambda s: parse_range(s, "focus-mm"), default=(12.0, 28.0))
+    p.add_argument("--gain-db", type=lambda s: parse_range(s, "gain-db"), default=(-8.0, 8.0))
+    p.add_argument("--radius-mm", default="4,7.5", help="choices '4,7.5' or a range '2:12'")
+    p.add_argument("--tilt-deg", type=lambda s: parse_range(s, "tilt-deg"), default=(0.0, 30.0))
+    p.add_argument("--force-n", type=lambda s: parse_range(s, "force-n"), default=(1.0, 15.0))
+    p.add_argument("--no-vessel", action="store_true", help="homogeneous phantom (for speckle checks)")
+    p.add_argument("--no-vessel-rate", type=float, default=0.05, help="fraction of frames with the vessel out of view")
+    p.add_argument("--surface", choices=["flat", "cylinder", "mixed"], default="mixed")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(a) -> int:
+    if ":" in a.radius_mm:
+        radius, is_range = parse_range(a.radius_mm, "radius-mm"), True
+    else:
+        radius, is_range = parse_choices(a.radius_mm, "radius-mm"), False
+    if a.frames_per_sweep < 1:
+        raise UsageError("--frames-per-sweep must be at least 1")
+    if a.workers < 1:
+        raise UsageError("--workers must be at least 1")
+    cfg = SimConfig(
+        n=a.n, seed=a.seed, frames_per_sweep=a.frames_per_sweep, frequency_mhz=a.frequency_mhz,
+        dynamic_range_db=a.dynamic_range_db, depth_mm=a.depth_mm, focus_mm=a.focus_mm, gain_db=a.gain_db,
+        radius_mm=radius, radius_is_range=is_range, tilt_deg=a.tilt_deg, force_n=a.force_n,
+        no_vessel=a.no_vessel, no_vessel_rate=0.0 if a.no_vessel else a.no_vessel_rate, surface=a.surface,
+    )
+    m = run(cfg, a.out, workers=a.workers, shard=a.shard, progress=not a.quiet)
+    if m is not None:
+        c = m["counts"]
+        print(f"{a.out / MANIFEST_NAME}: {c['frames']} frames ({c['with_vessel']} with vessel), splits {c['by_split']}; "
+              f"contact sheet {a.out / 'contact_sheet.png'}")
+    return 0

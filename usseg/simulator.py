@@ -1,0 +1,696 @@
+"""Fast phantom B-mode simulator (convolution model with view-dependent effects).
+
+What it computes, per 256x256 frame (see README "Simulator"):
+
+1. Geometry, per pixel: the pixel's point in the *undeformed* phantom (the probe
+   indentation compresses tissue above ``compression_depth_mm`` and flattens
+   compliant vessels into ellipses), the normalised lumen radius of each vessel,
+   the wall bands and their orientation to the beam.
+2. Scatterers: a complex Gaussian scatterer field frozen in the phantom's 3-D
+   space (a hashed lattice, so the same place always gives the same speckle),
+   summed over a few elevation samples weighted by the slice profile: moving the
+   probe out of plane decorrelates the speckle over about the slice thickness.
+   The local echogenicity varies slowly (pulp density) with sparse bright flocs;
+   the lumen holds only weak clutter, the wall is echogenic.
+3. Specular wall echoes: a coherent line on each interface, amplitude
+   R * |cos(angle to the beam)|^4, so proximal and distal walls are bright and
+   lateral walls are not; grazing incidence casts weak edge shadows.
+4. Point-spread function: separable, axial Gaussian set by the bandwidth
+   (shrinks with frequency), lateral Gaussian set by frequency and transmit focus
+   with a weak waist (dynamic receive focusing), blended over depth.
+5. Attenuation integrated along each beam (column) with the local coefficient:
+   fluid attenuates almost nothing, so tissue below the lumen is brighter
+   (posterior enhancement); air bubbles reflect strongly and shadow what lies
+   below. TGC (settable slope) compensates the nominal tissue loss; an
+   electronic noise floor is added before TGC, so it rises with depth.
+6. Log compression, linear in dB: ``grey = 255 * (20 log10(A) + gain_db -
+   reference_db + DR) / DR`` clipped to [0, 255]; invert with
+   ``A = 10 ** ((grey * DR / 255 - DR - gain_db + reference_db) / 20)``.
+
+The ground-truth mask is the exact lumen cross-section in the image plane:
+pixels near the boundary are supersampled 4x4 and the mask keeps pixels whose
+lumen fraction is at least one half.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import cv2
+import numpy as np
+from numba import njit, prange
+
+from .geometry import ImageGeometry, invert_transform
+from .phantom import CylinderSurface, Phantom
+from .settings import AcquisitionSettings
+
+REFERENCE_DB = 30.0  # white point: 20log10 of the envelope that maps to grey 255 at gain 0 (tissue ~32 dB below)
+SPEED_OF_SOUND_M_S = 1540.0
+LATTICE_MM = 0.12  # scatterer cell size (below the pixel size)
+ELEVATION_STEP_MM = 0.3
+N_ELEVATION = 5
+MAX_VESSELS = 8
+
+
+@dataclass(frozen=True)
+class Effects:
+    """Each physical effect can be switched off (for tests and ablations)."""
+
+    speckle: bool = True
+    psf: bool = True
+    attenuation: bool = True
+    tgc: bool = True
+    specular: bool = True
+    enhancement: bool = True  # fluid attenuates less than tissue
+    shadowing: bool = True  # bubbles and grazing wall edges
+    compression: bool = True  # probe indentation deforms tissue and vessels
+    elevation: bool = True  # finite slice thickness (out-of-plane decorrelation)
+    texture: bool = True  # pulp density variation and flocs
+    noise: bool = True  # electronic noise floor
+    focal_gain: bool = True
+
+
+@dataclass
+class Frame:
+    image: np.ndarray  # (H, W) uint8
+    mask: np.ndarray  # (H, W) uint8 {0, 1}: lumen of the target vessel(s)
+    vessel_masks: dict = field(default_factory=dict)  # name -> (H, W) uint8 {0, 1}
+    info: dict = field(default_factory=dict)
+    envelope: np.ndarray | None = None  # linear envelope before log compression (float32)
+
+
+# ---------------------------------------------------------------------------------
+# PSF model (values measured with the physics report; see benchmarks/physics_report.py)
+
+
+def lateral_fwhm_mm(frequency_mhz: float, depth_mm: np.ndarray, focus_mm: float) -> np.ndarray:
+    """Two-way lateral -6 dB width: smallest near the focus, weak waist.
+
+    With dynamic receive focusing the width is almost constant above the focus
+    and grows slowly beyond it (SIMUS: 35 mm / focus = 1.10-1.30).
+    """
+    w_f = 0.36 * (7.6 / frequency_mhz) ** 0.68
+    z = np.asarray(depth_mm, dtype=float)
+    near = 1.0 + 0.06 * np.clip((focus_mm - z) / max(focus_mm, 1e-6), 0.0, None) ** 2
+    far = 1.0 + 0.20 * np.clip((z - focus_mm) / 15.0, 0.0, None) ** 2
+    return w_f * near * far
+
+
+def axial_fwhm_mm(frequency_mhz: float) -> float:
+    """Axial -6 dB width: ~c / (2B) with 65 % fractional bandwidth (SIMUS-matched)."""
+    return 0.155 * 7.6 / frequency_mhz
+
+
+def _gauss_kernel(sigma_px: float) -> np.ndarray:
+    """Unit-energy sampled Gaussian (keeps the variance of white noise)."""
+    half = max(1, int(math.ceil(3.0 * sigma_px)))
+    x = np.arange(-half, half + 1, dtype=np.float64)
+    k = np.exp(-0.5 * (x / max(sigma_px, 1e-3)) ** 2)
+    return (k / np.sqrt(np.sum(k * k))).astype(np.float32)
+
+
+# ---------------------------------------------------------------------------------
+# numba kernels
+
+
+@njit(inline="always")
+def _mix(h):
+    h ^= h >> np.uint64(33)
+    h *= np.uint64(0xFF51AFD7ED558CCD)
+    h ^= h >> np.uint64(33)
+    h *= np.uint64(0xC4CEB9FE1A85EC53)
+    h ^= h >> np.uint64(33)
+    return h
+
+
+@njit(inline="always")
+def _hash3(ix, iy, iz, seed):
+    h = (
+        np.uint64(ix) * np.uint64(0x9E3779B97F4A7C15)
+        + np.uint64(iy) * np.uint64(0xC2B2AE3D27D4EB4F)
+        + np.uint64(iz) * np.uint64(0x165667B19E3779F9)
+        + np.uint64(seed) * np.uint64(0x27D4EB2F165667C5)
+    )
+    return _mix(h)
+
+
+@njit(inline="always")
+def _vessel_rho(qx, qy, qz, v, seg_a, seg_b, seg_r0, seg_r1, seg_v, seg_lo, seg_hi, vz, flat, widen):
+    """Normalised lumen radius rho (1 on the lumen boundary) of vessel v at q,
+    with the flattening of that vessel (elliptic, vertical axis along vz).
+    Also returns the local radius and the two ellipse components (for normals)."""
+    best = 1e30
+    best_r = 1.0
+    best_ov = 0.0
+    best_oh = 0.0
+    for s in range(seg_lo[v], seg_hi[v]):
+        ax = seg_a[s, 0]
+        ay = seg_a[s, 1]
+        az = seg_a[s, 2]
+        dx = seg_b[s, 0] - ax
+        dy = seg_b[s, 1] - ay
+        dz = seg_b[s, 2] - az
+        L2 = dx * dx + dy * dy + dz * dz
+        t = ((qx - ax) * dx + (qy - ay) * dy + (qz - az) * dz) / L2
+        if t < 0.0:
+            t = 0.0
+        elif t > 1.0:
+            t = 1.0
+        ox = qx - (ax + t * dx)
+        oy = qy - (ay + t * dy)
+        oz = qz - (az + t * dz)
+        r = seg_r0[s] + t * (seg_r1[s] - seg_r0[s])
+        # ellipse frame: n1 = vz projected perpendicular to the tangent
+        inv_l = 1.0 / math.sqrt(L2)
+        tx = dx * inv_l
+        ty = dy * inv_l
+        tz = dz * inv_l
+        c = vz[0] * tx + vz[1] * ty + vz[2] * tz
+        n1x = vz[0] - c * tx
+        n1y = vz[1] - c * ty
+        n1z = vz[2] - c * tz
+        nn = math.sqrt(n1x * n1x + n1y * n1y + n1z * n1z) + 1e-12
+        n1x /= nn
+        n1y /= nn
+        n1z /= nn
+        ov = ox * n1x + oy * n1y + oz * n1z
+        o2 = ox * ox + oy * oy + oz * oz
+        oh2 = o2 - ov * ov
+        if oh2 < 0.0:
+            oh2 = 0.0
+        a = r * (1.0 - flat[v])
+        b = r * (1.0 + widen[v])
+        rho = math.sqrt((ov / a) ** 2 + oh2 / (b * b))
+        if rho < best:
+            best = rho
+            best_r = r
+            best_ov = ov / (a * a)
+            best_oh = math.sqrt(oh2) / (b * b)
+    return best, best_r, best_ov, best_oh
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def _render_kernel(
+    R, t, W, H, dx, dz, x0, z0,
+    col_delta, comp_depth, comp_on,
+    seg_a, seg_b, seg_r0, seg_r1, seg_v, seg_lo, seg_hi, n_v,
+    flat, widen, wall_ratio, wall_echo, wall_refl, vbox,
+    refl_c, refl_r, refl_R,
+    surf_kind, surf_radius, bottom_z, half_x, half_y,
+    echo_lowfreq, lumen_echo, seed, lattice, clump_cell, clump_p, clump_gain,
+    elev_off, elev_w, speckle_on, specular_on, shadow_on, texture_on, enh_on,
+    alpha_tissue,
+    out_re, out_im, out_alpha, out_loss, out_rho, out_inside,
+):
+    ex = R[0, 1]
+    ey = R[1, 1]
+    ez = R[2, 1]
+    vz = np.empty(3)
+    vz[0] = R[0, 2]
+    vz[1] = R[1, 2]
+    vz[2] = R[2, 2]
+    inv_lat = 1.0 / lattice
+    inv_clump = 1.0 / clump_cell
+    n_el = elev_off.shape[1]
+    for v in prange(H):
+        zpd = z0 + v * dz  # deformed probe-frame depth
+        for u in range(W):
+            xp = x0 + u * dx
+            delta = col_delta[u]
+            if comp_on and delta > 0.0 and zpd < comp_depth - delta:
+                D = zpd / (1.0 - delta / comp_depth)
+            else:
+                D = zpd + (delta if delta > 0.0 else 0.0)
+            zu = D - (delta if delta > 0.0 else 0.0)
+            qx = R[0, 0] * xp + R[0, 2] * zu + t[0]
+            qy = R[1, 0] * xp + R[1, 2] * zu + t[1]
+            qz = R[2, 0] * xp + R[2, 2] * zu + t[2]
+            # inside the gel block?
+            if surf_kind == 1:
+                rr = surf_radius * surf_radius - qx * qx
+                sh = (math.sqrt(rr) - surf_radius) if rr > 0.0 else -1e9
+            else:
+                sh = 0.0
+            inside = (qz <= sh + 1e-6) and (qz > bottom_z) and (abs(qx) < half_x) and (abs(qy) < half_y)
+            out_inside[v, u] = 1 if inside else 0
+            if not inside:
+                out_re[v, u] = 0.0
+                out_im[v, u] = 0.0
+                out_alpha[v, u] = 0.0
+                out_loss[v, u] = 0.0
+                for k in range(n_v):
+                    out_rho[k, v, u] = 1e3
+                continue
+            amp = echo_lowfreq[v, u] if texture_on else 1.0
+            alpha = alpha_tissue
+            loss = 0.0
+            spec = 0.0
+            for k in range(n_v):
+                if u < vbox[k, 0] or u > vbox[k, 1] or v < vbox[k, 2] or v > vbox[k, 3]:
+                    out_rho[k, v, u] = 1e3
+                    continue
+                rho, r, gv, gh = _vessel_rho(qx, qy, qz, k, seg_a, seg_b, seg_r0, seg_r1, seg_v, seg_lo, seg_hi, vz, flat, widen)
+                out_rho[k, v, u] = rho
+                rw = 1.0 + wall_ratio[k]
+                if rho < 1.0:
+                    amp = lumen_echo
+                    if enh_on:
+                        alpha = 0.002
+                elif rho < rw:
+                    amp = wall_echo[k] * (echo_lowfreq[v, u] if texture_on else 1.0)
+                # specular lines on both interfaces, strongest facing the beam
+                if specular_on or shadow_on:
+                    gn = math.sqrt(gv * gv + gh * gh) + 1e-12
+                    cosb = abs(gv) / gn
+                    for iface in range(2):
+                        rho_i = 1.0 if iface == 0 else rw
+                        dist_px = abs(rho - rho_i) * r / dz
+                        if dist_px < 1.0:
+                            wline = 1.0 - dist_px
+                            if specular_on:
+                                spec += wall_refl[k] * cosb ** 4 * wline * 120.0
+                            if shadow_on:
+                                loss += 1.5 * (1.0 - cosb) ** 4 * wline
+            for k in range(refl_r.shape[0]):
+                ddx = qx - refl_c[k, 0]
+                ddy = qy - refl_c[k, 1]
+                ddz = qz - refl_c[k, 2]
+                d = math.sqrt(ddx * ddx + ddy * ddy + ddz * ddz)
+                if d < refl_r[k]:
+                    amp = 0.0
+                    if shadow_on:
+                        loss += 40.0 * dz / refl_r[k]
+                elif d < refl_r[k] + dz:
+                    # top surface of the bubble faces the beam
+                    cb = abs(ddx * vz[0] + ddy * vz[1] + ddz * vz[2]) / (d + 1e-12)
+                    spec += refl_R[k] * cb ** 2 * 400.0
+            # flocs: sparse bright round clumps of pulp
+            if texture_on and clump_p > 0.0:
+                cx = math.floor(qx * inv_clump)
+                cy = math.floor(qy * inv_clump)
+                cz = math.floor(qz * inv_clump)
+                hc = _hash3(np.int64(cx), np.int64(cy), np.int64(cz), seed + 7)
+                if (hc & np.uint64(0xFFFF)) < np.uint64(clump_p * 65536.0):
+                    fx = ((hc >> np.uint64(16)) & np.uint64(0xFF)) / 256.0
+                    fy = ((hc >> np.uint64(24)) & np.uint64(0xFF)) / 256.0
+                    fz = ((hc >> np.uint64(32)) & np.uint64(0xFF)) / 256.0
+                    px = (cx + 0.25 + 0.5 * fx) * clump_cell - qx
+                    py = (cy + 0.25 + 0.5 * fy) * clump_cell - qy
+                    pz = (cz + 0.25 + 0.5 * fz) * clump_cell - qz
+                    if px * px + py * py + pz * pz < (0.3 * clump_cell) ** 2 and amp > 0.5:
+                        amp *= clump_gain
+            # frozen complex scatterer field, summed over the elevation slice
+            sre = 0.0
+            sim = 0.0
+            if speckle_on:
+                for j in range(n_el):
+                    oj = elev_off[v, j]
+                    wj = elev_w[v, j]
+                    h = _hash3(
+                        np.int64(math.floor((qx + oj * ex) * inv_lat)),
+                        np.int64(math.floor((qy + oj * ey) * inv_lat)),
+                        np.int64(math.floor((qz + oj * ez) * inv_lat)),
+                        seed,
+                    )
+                    u1 = (h & np.uint64(0xFFFF)) / 65536.0
+                    u2 = ((h >> np.uint64(16)) & np.uint64(0xFFFF)) / 65536.0
+                    u3 = ((h >> np.uint64(32)) & np.uint64(0xFFFF)) / 65536.0
+                    u4 = (h >> np.uint64(48)) / 65536.0
+                    sre += wj * (u1 + u2 - 1.0)
+                    sim += wj * (u3 + u4 - 1.0)
+                sre *= 1.7320508  # var(u1+u2-1) = 1/6 -> unit complex variance
+                sim *= 1.7320508
+            else:
+                sre = 1.0
+            out_re[v, u] = amp * sre + spec
+            out_im[v, u] = amp * sim
+            out_alpha[v, u] = alpha
+            out_loss[v, u] = loss
+
+
+@njit(fastmath=True, cache=True)
+def _value_noise(px, py, pz, cell, seed):
+    """Smooth 3-D value noise in [-1, 1] (trilinear over a hashed lattice)."""
+    n = px.shape[0]
+    out = np.empty(n)
+    inv = 1.0 / cell
+    for i in range(n):
+        x = px[i] * inv
+        y = py[i] * inv
+        z = pz[i] * inv
+        ix = math.floor(x)
+        iy = math.floor(y)
+        iz = math.floor(z)
+        fx = x - ix
+        fy = y - iy
+        fz = z - iz
+        fx = fx * fx * (3 - 2 * fx)
+        fy = fy * fy * (3 - 2 * fy)
+        fz = fz * fz * (3 - 2 * fz)
+        acc = 0.0
+        for cx in range(2):
+            wx = fx if cx else 1 - fx
+            for cy in range(2):
+                wy = fy if cy else 1 - fy
+                for cz in range(2):
+                    wz = fz if cz else 1 - fz
+                    h = _hash3(np.int64(ix + cx), np.int64(iy + cy), np.int64(iz + cz), seed)
+                    acc += wx * wy * wz * ((h & np.uint64(0xFFFFFF)) / 16777216.0 * 2.0 - 1.0)
+        out[i] = acc
+    return out
+
+
+@njit(parallel=True, cache=True)
+def _supersample_mask(R, t, xs, zs, dx, dz, col_delta, comp_depth, comp_on, cand_v, cand_u,
+                      seg_a, seg_b, seg_r0, seg_r1, seg_v, seg_lo, seg_hi, k, flat, widen, n_sub):
+    """Lumen fraction of candidate pixels from n_sub x n_sub sub-samples."""
+    vz = np.empty(3)
+    vz[0] = R[0, 2]
+    vz[1] = R[1, 2]
+    vz[2] = R[2, 2]
+    out = np.zeros(cand_v.shape[0])
+    for i in prange(cand_v.shape[0]):
+        v = cand_v[i]
+        u = cand_u[i]
+        delta = col_delta[u]
+        cnt = 0
+        for a in range(n_sub):
+            zpd = zs + (v - 0.5 + (a + 0.5) / n_sub) * dz
+            if comp_on and delta > 0.0 and zpd < comp_depth - delta:
+                D = zpd / (1.0 - delta / comp_depth)
+            else:
+                D = zpd + (delta if delta > 0.0 else 0.0)
+            zu = D - (delta if delta > 0.0 else 0.0)
+            for b in range(n_sub):
+                xp = xs + (u - 0.5 + (b + 0.5) / n_sub) * dx
+                qx = R[0, 0] * xp + R[0, 2] * zu + t[0]
+                qy = R[1, 0] * xp + R[1, 2] * zu + t[1]
+                qz = R[2, 0] * xp + R[2, 2] * zu + t[2]
+                rho, r, gv, gh = _vessel_rho(qx, qy, qz, k, seg_a, seg_b, seg_r0, seg_r1, seg_v, seg_lo, seg_hi, vz, flat, widen)
+                if rho < 1.0:
+                    cnt += 1
+        out[i] = cnt / (n_sub * n_sub)
+    return out
+
+
+# ---------------------------------------------------------------------------------
+
+
+class Simulator:
+    """Renders B-mode frames of one phantom; cheap to construct, reusable."""
+
+    def __init__(self, phantom: Phantom, effects: Effects = Effects()):
+        self.phantom = phantom
+        self.effects = effects
+        vessels = list(phantom.vessels)
+        if len(vessels) > MAX_VESSELS:
+            raise ValueError(f"at most {MAX_VESSELS} vessels per phantom")
+        self._vessels = vessels
+        seg_a, seg_b, r0, r1, sv, lo, hi = [], [], [], [], [], [], []
+        for k, ves in enumerate(vessels):
+            p, r = ves.points, ves.radii
+            lo.append(len(seg_a))
+            for i in range(len(p) - 1):
+                if np.linalg.norm(p[i + 1] - p[i]) < 1e-9:
+                    continue
+                seg_a.append(p[i])
+                seg_b.append(p[i + 1])
+                r0.append(r[i])
+                r1.append(r[i + 1])
+                sv.append(k)
+            hi.append(len(seg_a))
+        self._seg_a = np.array(seg_a, dtype=np.float64).reshape(-1, 3)
+        self._seg_b = np.array(seg_b, dtype=np.float64).reshape(-1, 3)
+        self._seg_r0 = np.array(r0, dtype=np.float64)
+        self._seg_r1 = np.array(r1, dtype=np.float64)
+        self._seg_v = np.array(sv, dtype=np.int64)
+        self._seg_lo = np.array(lo, dtype=np.int64)
+        self._seg_hi = np.array(hi, dtype=np.int64)
+        self._vmax_r = np.array([v.radii.max() for v in vessels]) if vessels else np.zeros(0)
+        refl = phantom.reflectors
+        self._refl_c = np.array([b.center_mm for b in refl], dtype=np.float64).reshape(-1, 3)
+        self._refl_r = np.array([b.radius_mm for b in refl], dtype=np.float64)
+        self._refl_R = np.array([b.reflectivity for b in refl], dtype=np.float64)
+
+    # -- helpers --------------------------------------------------------------------
+    def indentation_mm(self, T_world_probe: np.ndarray, geom: ImageGeometry) -> np.ndarray:
+        """Per-column indentation of the probe face into the surface (mm, along z_p)."""
+        xs = -geom.array_length_mm / 2 + (np.arange(geom.width_px) + 0.5) * geom.spacing_x_mm
+        face = T_world_probe[:3, 0][None] * xs[:, None] + T_world_probe[:3, 3][None]
+        h = self.phantom.surface.height_mm(face[:, 0], face[:, 1])
+        cos_down = max(-float(T_world_probe[2, 2]), 0.2)  # probe z vs world -z
+        return (h - face[:, 2]) / cos_down
+
+    def _vessel_params(self, T_world_probe, mean_indent_mm: float, geom: ImageGeometry):
+        """Flattening per vessel from the tissue strain, and pixel bounding boxes."""
+        tis = self.phantom.tissue
+        n_v = len(self._vessels)
+        flat = np.zeros(MAX_VESSELS)
+        widen = np.zeros(MAX_VESSELS)
+        wall_ratio = np.zeros(MAX_VESSELS)
+        wall_echo = np.zeros(MAX_VESSELS)
+        wall_refl = np.zeros(MAX_VESSELS)
+        vbox = np.zeros((MAX_VESSELS, 4), dtype=np.int64)
+        strain = max(mean_indent_mm, 0.0) / tis.compression_depth_mm if self.effects.compression else 0.0
+        T_pw = invert_transform(T_world_probe)
+        for k, ves in enumerate(self._vessels):
+            c = float(np.clip(1.5 * ves.compliance * strain, 0.0, 0.7))
+            flat[k] = c
+            widen[k] = 0.5 * c
+            rmean = float(np.mean(ves.radii))
+            wall_ratio[k] = ves.wall_thickness_mm / rmean
+            wall_echo[k] = ves.wall_echogenicity
+            wall_refl[k] = ves.wall_reflectivity
+            # bounding box in pixels of the vessel's segments near the plane
+            pa = self._seg_a[self._seg_lo[k]:self._seg_hi[k]] @ T_pw[:3, :3].T + T_pw[:3, 3]
+            pb = self._seg_b[self._seg_lo[k]:self._seg_hi[k]] @ T_pw[:3, :3].T + T_pw[:3, 3]
+            reach = self._vmax_r[k] * (1 + widen[k]) + ves.wall_thickness_mm + 1.0
+            lo = np.minimum(pa, pb) - reach
+            hi = np.maximum(pa, pb) + reach
+            near = (lo[:, 1] <= 0) & (hi[:, 1] >= 0)
+            if not near.any():
+                vbox[k] = (1, 0, 1, 0)  # empty box
+                continue
+            # undeformed depth is larger than the displayed one: widen the box downwards
+            xmin, xmax = lo[near, 0].min(), hi[near, 0].max()
+            zmin, zmax = lo[near, 2].min() - max(mean_indent_mm, 0.0), hi[near, 2].max()
+            u0 = int(np.floor((xmin + geom.array_length_mm / 2) / geom.spacing_x_mm)) - 1
+            u1 = int(np.ceil((xmax + geom.array_length_mm / 2) / geom.spacing_x_mm)) + 1
+            v0 = int(np.floor((zmin - geom.eps0_mm) / geom.spacing_z_mm)) - 1
+            v1 = int(np.ceil((zmax - geom.eps0_mm) / geom.spacing_z_mm)) + 1
+            vbox[k] = (max(u0, 0), min(u1, geom.width_px - 1), max(v0, 0), min(v1, geom.height_px - 1))
+        return n_v, flat, widen, wall_ratio, wall_echo, wall_refl, vbox
+
+    def _elevation_profile(self, z_mm: np.ndarray, settings: AcquisitionSettings):
+        """Offsets and weights of the elevation samples per row (unit energy)."""
+        if not self.effects.elevation:
+            off = np.zeros((len(z_mm), 1))
+            return off, np.ones((len(z_mm), 1))
+        lam = SPEED_OF_SOUND_M_S / (settings.frequency_mhz * 1e3)  # mm
+        # elevation lens focus ~18 mm; -6 dB slice ~0.8 mm there, wider elsewhere
+        fwhm = 0.8 * (lam / 0.203) ** 0.5 * np.sqrt(1.0 + ((z_mm - 18.0) / 12.0) ** 2)
+        sig = fwhm / 2.355
+        off = (np.arange(N_ELEVATION) - (N_ELEVATION - 1) / 2) * ELEVATION_STEP_MM
+        off = np.broadcast_to(off, (len(z_mm), N_ELEVATION)).copy()
+        w = np.exp(-0.5 * (off / sig[:, None]) ** 2)
+        w /= np.sqrt(np.sum(w * w, axis=1, keepdims=True))
+        return off, w
+
+    # -- main entry -----------------------------------------------------------------
+    def render(
+        self,
+        T_world_probe: np.ndarray,
+        settings: AcquisitionSettings = AcquisitionSettings(),
+        indentation_mm: float | None = None,
+        noise_seed: int = 0,
+        keep_envelope: bool = False,
+    ) -> Frame:
+        """Render the frame under ``T_world_probe`` (probe face centre, mm).
+
+        The probe's pose already encodes how deep it presses into the gel;
+        ``indentation_mm`` overrides that (e.g. to render a force without moving
+        the probe). ``noise_seed`` varies the electronic noise between frames.
+        """
+        settings.validate()
+        fx = self.effects
+        tis = self.phantom.tissue
+        geom = settings.geometry()
+        W, H = geom.width_px, geom.height_px
+        dx, dz = geom.spacing_x_mm, geom.spacing_z_mm
+        x0 = -geom.array_length_mm / 2 + 0.5 * dx
+        z0 = geom.eps0_mm + 0.5 * dz
+        T = np.asarray(T_world_probe, dtype=np.float64)
+        if not np.all(np.isfinite(T)):
+            raise ValueError("probe pose contains NaN or inf")
+        R = np.ascontiguousarray(T[:3, :3])
+        t = np.ascontiguousarray(T[:3, 3])
+        col_delta = self.indentation_mm(T, geom)
+        if indentation_mm is not None:
+            col_delta = np.full(W, float(indentation_mm))
+        coupled = col_delta > -0.3  # columns whose face touches the gel
+        mean_indent = float(np.mean(col_delta[coupled])) if coupled.any() else 0.0
+        n_v, flat, widen, wall_ratio, wall_echo, wall_refl, vbox = self._vessel_params(T, mean_indent, geom)
+
+        z_rows = z0 + np.arange(H) * dz
+        elev_off, elev_w = self._elevation_profile(z_rows, settings)
+        # slowly varying echogenicity (pulp density), on a coarse grid then resized
+        if fx.texture:
+            echo_lf = self._lowfreq_echo(R, t, geom)
+        else:
+            echo_lf = np.ones((H, W))
+        surf = self.phantom.surface
+        surf_kind = 1 if isinstance(surf, CylinderSurface) else 0
+        surf_radius = float(getattr(surf, "radius_mm", 0.0))
+        out_re = np.empty((H, W), np.float32)
+        out_im = np.empty((H, W), np.float32)
+        out_alpha = np.empty((H, W), np.float32)
+        out_loss = np.empty((H, W), np.float32)
+        out_rho = np.empty((max(n_v, 1), H, W), np.float32)
+        out_inside = np.empty((H, W), np.uint8)
+        _render_kernel(
+            R, t, W, H, dx, dz, x0, z0,
+            np.ascontiguousarray(col_delta), tis.compression_depth_mm, fx.compression,
+            self._seg_a, self._seg_b, self._seg_r0, self._seg_r1, self._seg_v, self._seg_lo, self._seg_hi, n_v,
+            flat, widen, wall_ratio, wall_echo, wall_refl, vbox,
+            self._refl_c, self._refl_r, self._refl_R,
+            surf_kind, surf_radius, self.phantom.bottom_mm, self.phantom.half_size_mm[0], self.phantom.half_size_mm[1],
+            echo_lf, tis.lumen_echogenicity, np.int64(self.phantom.seed), LATTICE_MM, tis.clump_size_mm,
+            tis.clump_probability, tis.clump_gain,
+            elev_off, elev_w, fx.speckle, fx.specular, fx.shadowing, fx.texture, fx.enhancement,
+            tis.attenuation_db_cm_mhz,
+            out_re, out_im, out_alpha, out_loss, out_rho, out_inside,
+        )
+        # columns not coupled to the gel (air under the probe edge) stay black
+        out_re[:, ~coupled] = 0.0
+        out_im[:, ~coupled] = 0.0
+
+        # PSF: axial then depth-dependent lateral (blend of three widths)
+        if fx.psf:
+            sig_ax = axial_fwhm_mm(settings.frequency_mhz) / 2.355 / dz
+            kax = _gauss_kernel(sig_ax)
+            one = np.ones(1, np.float32)
+            re = cv2.sepFilter2D(out_re, -1, one, kax, borderType=cv2.BORDER_REFLECT)
+            im = cv2.sepFilter2D(out_im, -1, one, kax, borderType=cv2.BORDER_REFLECT)
+            fw = lateral_fwhm_mm(settings.frequency_mhz, z_rows, settings.focus_mm) / 2.355 / dx
+            levels = np.array([fw.min(), 0.5 * (fw.min() + fw.max()), fw.max()])
+            blurred = []
+            for s in levels:
+                kl = _gauss_kernel(float(s))
+                blurred.append((cv2.sepFilter2D(re, -1, kl, one, borderType=cv2.BORDER_REFLECT),
+                                cv2.sepFilter2D(im, -1, kl, one, borderType=cv2.BORDER_REFLECT)))
+            if levels[2] - levels[0] < 1e-6:
+                re, im = blurred[0]
+            else:
+                pos = (fw - levels[0]) / (levels[2] - levels[0]) * 2.0
+                w1 = np.clip(1.0 - np.abs(pos - 0.0), 0, 1)[:, None].astype(np.float32)
+                w2 = np.clip(1.0 - np.abs(pos - 1.0), 0, 1)[:, None].astype(np.float32)
+                w3 = np.clip(1.0 - np.abs(pos - 2.0), 0, 1)[:, None].astype(np.float32)
+                re = w1 * blurred[0][0] + w2 * blurred[1][0] + w3 * blurred[2][0]
+                im = w1 * blurred[0][1] + w2 * blurred[1][1] + w3 * blurred[2][1]
+        else:
+            re, im = out_re, out_im
+
+        # attenuation along each beam, bubbles' and edges' transmission loss, TGC
+        f = settings.frequency_mhz
+        gain_db = np.zeros((H, 1), np.float32)
+        if fx.attenuation:
+            alpha = out_alpha if fx.enhancement else np.where(out_inside > 0, tis.attenuation_db_cm_mhz, 0.0).astype(np.float32)
+            path_db = 2.0 * f * np.cumsum(alpha, axis=0) * (dz / 10.0)
+            att_db = -path_db
+        else:
+            att_db = np.zeros((H, W), np.float32)
+        if fx.shadowing:
+            att_db = att_db - 2.0 * np.cumsum(out_loss, axis=0)
+        if fx.focal_gain:
+            dof = 7.0 * (SPEED_OF_SOUND_M_S / (f * 1e3)) * 2.0 ** 2 + 4.0
+            gain_db += (3.0 * np.exp(-(((z_rows - settings.focus_mm) / dof) ** 2)))[:, None].astype(np.float32)
+        amp = np.power(10.0, att_db / 20.0, dtype=np.float32)
+        re = re * amp
+        im = im * amp
+        if fx.noise:
+            rng = np.random.default_rng((self.phantom.seed * 1_000_003 + noise_seed) & 0xFFFFFFFF)
+            noise_amp = 10 ** (-60.0 / 20.0)
+            re = re + rng.standard_normal((H, W), np.float32) * noise_amp
+            im = im + rng.standard_normal((H, W), np.float32) * noise_amp
+        tgc = settings.tgc_slope_db_per_cm
+        if tgc is None:
+            tgc = 2.0 * tis.attenuation_db_cm_mhz * f if fx.attenuation else 0.0
+        if fx.tgc:
+            gain_db = gain_db + (tgc * z_rows / 10.0)[:, None].astype(np.float32)
+        env = np.sqrt(re * re + im * im) * np.power(10.0, gain_db / 20.0, dtype=np.float32)
+        image = envelope_to_grey(env, settings)
+
+        # masks: exact lumen cross-section (supersampled at the boundary)
+        masks = {}
+        for k, ves in enumerate(self._vessels):
+            rho = out_rho[k]
+            m = (rho < 1.0).astype(np.uint8)
+            r_px = max(float(self._vmax_r[k]) / min(dx, dz), 1.0)
+            band = np.abs(rho - 1.0) < 2.0 / r_px
+            if band.any():
+                cv_, cu_ = np.nonzero(band)
+                frac = _supersample_mask(
+                    R, t, x0, z0, dx, dz, np.ascontiguousarray(col_delta), tis.compression_depth_mm, fx.compression,
+                    cv_.astype(np.int64), cu_.astype(np.int64),
+                    self._seg_a, self._seg_b, self._seg_r0, self._seg_r1, self._seg_v, self._seg_lo, self._seg_hi,
+                    k, flat, widen, 4,
+                )
+                m[cv_, cu_] = (frac >= 0.5).astype(np.uint8)
+            m[:, ~coupled] = 0
+            masks[ves.name] = m
+        target = np.zeros((H, W), np.uint8)
+        for ves in self._vessels:
+            if ves.is_target:
+                target |= masks[ves.name]
+        info = {
+            "indentation_mm": mean_indent,
+            "coupled_fraction": float(coupled.mean()),
+            "flattening": {ves.name: float(flat[k]) for k, ves in enumerate(self._vessels)},
+            "reference_db": REFERENCE_DB,
+        }
+        return Frame(image, target, masks, info, env if keep_envelope else None)
+
+    def _lowfreq_echo(self, R, t, geom: ImageGeometry, step_px: int = 8) -> np.ndarray:
+        tis = self.phantom.tissue
+        W, H = geom.width_px, geom.height_px
+        us = np.arange(0, W + step_px, step_px)
+        vs = np.arange(0, H + step_px, step_px)
+        U, V = np.meshgrid(us, vs)
+        xp = -geom.array_length_mm / 2 + (U.ravel() + 0.5) * geom.spacing_x_mm
+        zp = geom.eps0_mm + (V.ravel() + 0.5) * geom.spacing_z_mm
+        q = np.column_stack([xp, np.zeros_like(xp), zp]) @ R.T + t
+        n1 = _value_noise(q[:, 0], q[:, 1], q[:, 2], tis.variation_scale_mm, np.int64(self.phantom.seed + 3))
+        n2 = _value_noise(q[:, 0], q[:, 1], q[:, 2], tis.variation_scale_mm / 2.5, np.int64(self.phantom.seed + 5))
+        g = np.exp(tis.density_variation * (0.8 * n1 + 0.45 * n2) * 1.6).reshape(V.shape).astype(np.float32)
+        full = cv2.resize(g, (len(us) * step_px, len(vs) * step_px), interpolation=cv2.INTER_LINEAR)
+        off = step_px // 2
+        return np.ascontiguousarray(full[off:off + H, off:off + W]).astype(np.float64)
+
+
+def envelope_to_grey(envelope: np.ndarray, settings: AcquisitionSettings) -> np.ndarray:
+    """Log compression, linear in dB (see module docstring for the inverse)."""
+    dr = settings.dynamic_range_db
+    db = 20.0 * np.log10(np.maximum(envelope, 1e-12)) + settings.gain_db - REFERENCE_DB
+    g = 255.0 * (db + dr) / dr
+    return np.clip(np.rint(g), 0, 255).astype(np.uint8)
+
+
+def grey_to_envelope(grey: np.ndarray, settings: AcquisitionSettings) -> np.ndarray:
+    """Inverse of :func:`envelope_to_grey` (exact up to quantisation; 0 and 255 are censored)."""
+    dr = settings.dynamic_range_db
+    return np.power(10.0, (np.asarray(grey, float) * dr / 255.0 - dr - settings.gain_db + REFERENCE_DB) / 20.0)
+
+
+def grey_mapping(settings: AcquisitionSettings) -> dict:
+    """Manifest record of the grey mapping so anyone can invert it."""
+    return {
+        "kind": "linear_in_db",
+        "formula": "grey = clip(round(255 * (20*log10(A) + gain_db - reference_db + dynamic_range_db) / dynamic_range_db), 0, 255)",
+        "inverse": "A = 10 ** ((grey * dynamic_range_db / 255 - dynamic_range_db - gain_db + reference_db) / 20)",
+        "reference_db": REFERENCE_DB,
+    }
+
+
+def effects_dict(effects: Effects) -> dict:
+    return asdict(effects)
