@@ -1,0 +1,91 @@
+"""usseg-export onnx: verified export, dynamic batch, metadata, refusal to write bad models."""
+
+import numpy as np
+import pytest
+import torch
+
+from train.checkpoint import CheckpointError, save_checkpoint
+from train.export import ExportError, export_checkpoint
+from train.export_cli import _main as export_main
+from usseg.inference import SegmentationModel, read_metadata
+from usseg.model import UNet, preset_config
+
+
+def tiny_checkpoint(path, hw=(64, 64), seed=0):
+    torch.manual_seed(seed)
+    cfg = preset_config("tiny")
+    save_checkpoint(path, {"model": UNet(cfg).state_dict(), "model_config": cfg.to_dict(), "input_hw": list(hw),
+                           "preset": "tiny", "pixel_spacing_mm": [0.15, 0.16], "data_manifest_hash": "abc123",
+                           "threshold": 0.5, "normalisation": {"scale": 1 / 255, "offset": 0.0}})
+    return path
+
+
+def test_export_verifies_and_embeds_metadata(tmp_path):
+    ck = tiny_checkpoint(tmp_path / "best.pt")
+    lines = []
+    meta = export_checkpoint(ck, tmp_path / "m.onnx", log=lines.append)
+    assert any("batch 10" in s for s in lines)
+    diffs = meta["verification"]["max_abs_logit_diff"]
+    assert set(diffs) == {"1", "2", "10"} and max(diffs.values()) <= 1e-4
+    m = read_metadata(tmp_path / "m.onnx")
+    assert m["input_hw"] == [64, 64] and m["preset"] == "tiny" and m["data_manifest_hash"] == "abc123"
+    assert m["pixel_spacing_mm"] == [0.15, 0.16] and m["opset"] == 17
+
+
+def test_dynamic_batch_matches_torch(tmp_path):
+    import onnxruntime as ort
+
+    ck = tiny_checkpoint(tmp_path / "best.pt")
+    export_checkpoint(ck, tmp_path / "m.onnx", log=lambda s: None)
+    sess = ort.InferenceSession(str(tmp_path / "m.onnx"), providers=["CPUExecutionProvider"])
+    model = UNet(preset_config("tiny"))
+    model.load_state_dict(torch.load(ck, weights_only=True)["model"])
+    model.eval()
+    for b in (1, 3, 7):
+        x = torch.rand(b, 1, 64, 64)
+        out = sess.run(None, {"image": x.numpy()})[0]
+        with torch.no_grad():
+            assert np.abs(out - model(x).numpy()).max() < 1e-4
+    assert not isinstance(sess.get_inputs()[0].shape[0], int)
+    assert SegmentationModel(tmp_path / "m.onnx").dynamic_batch
+
+
+def test_refuses_to_write_when_verification_fails(tmp_path):
+    ck = tiny_checkpoint(tmp_path / "best.pt")
+    good = tmp_path / "m.onnx"
+    export_checkpoint(ck, good, log=lambda s: None)
+    before = good.read_bytes()
+    tiny_checkpoint(ck, seed=1)  # different weights, would produce a different file
+    with pytest.raises(ExportError, match="not written"):
+        export_checkpoint(ck, good, tolerance=0.0 - 1.0, log=lambda s: None)
+    assert good.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_corrupt_checkpoint_one_line_error(tmp_path, capsys):
+    ck = tiny_checkpoint(tmp_path / "best.pt")
+    data = ck.read_bytes()
+    bad = tmp_path / "trunc.pt"
+    bad.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupt or truncated"):
+        export_checkpoint(bad, tmp_path / "x.onnx")
+    from usseg.cli_util import run_cli
+
+    assert run_cli(export_main, ["onnx", "--checkpoint", str(bad), "--out", str(tmp_path / "x.onnx")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "trunc.pt" in err[0]
+    assert not (tmp_path / "x.onnx").exists()
+    notckpt = tmp_path / "weights.pt"
+    torch.save({"a": torch.zeros(1)}, notckpt)
+    with pytest.raises(CheckpointError, match="not a usseg checkpoint"):
+        export_checkpoint(notckpt, tmp_path / "x.onnx")
+
+
+def test_truncated_onnx_is_rejected(tmp_path):
+    from usseg.inference import ModelFileError
+
+    export_checkpoint(tiny_checkpoint(tmp_path / "best.pt"), tmp_path / "m.onnx", log=lambda s: None)
+    data = (tmp_path / "m.onnx").read_bytes()
+    (tmp_path / "t.onnx").write_bytes(data[: len(data) // 3])
+    with pytest.raises(ModelFileError):
+        SegmentationModel(tmp_path / "t.onnx")

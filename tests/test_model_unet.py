@@ -1,0 +1,56 @@
+"""U-Net presets, GroupNorm everywhere, shapes, config errors."""
+
+import pytest
+import torch
+from torch import nn
+
+from usseg.model import PRESETS, ModelConfigError, UNet, UNetConfig, count_flops, count_parameters, preset_config
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_presets_shape_and_groupnorm(name):
+    m = UNet(preset_config(name)).eval()
+    x = torch.rand(2, 1, 64, 64)
+    with torch.no_grad():
+        y = m(x)
+    assert y.shape == (2, 1, 64, 64)
+    assert not any(isinstance(k, nn.BatchNorm2d) for k in m.modules())
+    assert any(isinstance(k, nn.GroupNorm) for k in m.modules())
+
+
+def test_paper_preset_is_classic_unet():
+    cfg = preset_config("paper")
+    assert cfg.channels() == [64, 128, 256, 512, 1024]
+    n = count_parameters(UNet(cfg))
+    assert 28e6 < n < 35e6  # the classic U-Net has ~31 M parameters
+
+
+def test_realtime_is_much_cheaper():
+    rt, paper = UNet(preset_config("realtime")), UNet(preset_config("paper"))
+    assert count_flops(rt) * 50 < count_flops(paper)
+
+
+def test_overrides_and_errors():
+    assert preset_config("realtime", base_channels=16).base_channels == 16
+    with pytest.raises(ModelConfigError, match="unknown preset"):
+        preset_config("huge")
+    with pytest.raises(ModelConfigError, match="base_channels"):
+        UNetConfig(base_channels=1).validate()
+    with pytest.raises(ModelConfigError, match="input_stride"):
+        UNetConfig(input_stride=3).validate()
+    with pytest.raises(ModelConfigError, match="unknown model config"):
+        UNetConfig.from_dict({"base_channels": 8, "nonsense": 1})
+    with pytest.raises(ModelConfigError, match="depth"):
+        UNetConfig(depth=0).validate()
+
+
+def test_roundtrip_dict():
+    cfg = preset_config("realtime")
+    assert UNetConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_gradients_flow():
+    m = UNet(preset_config("tiny"))
+    y = m(torch.rand(1, 1, 32, 32)).sum()
+    y.backward()
+    assert all(p.grad is not None for p in m.parameters())

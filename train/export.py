@@ -1,0 +1,157 @@
+"""Checkpoint -> ``model.onnx`` that verifies itself before it is written.
+
+* Legacy TorchScript exporter (``dynamo=False``) at opset 17: GroupNorm becomes
+  InstanceNormalization + Mul/Add, which every onnxruntime runs natively (the
+  GroupNormalization op only exists from opset 18/21 and needs a recent kernel).
+* The example input has batch 2 (a batch-1 example may freeze the batch axis);
+  the batch axis is named ``batch`` and left dynamic.
+* onnxruntime is compared with PyTorch at batch 1, 2 and 10 on random frames and
+  on near-constant (dark) frames, where normalisation errors are largest. Above
+  ``tolerance`` (1e-4 max abs logit difference) nothing is written.
+* The usseg metadata (input size, spacing, normalisation, threshold, preset,
+  data manifest hash, verification result) goes into ``metadata_props``; the
+  file is written to a temporary name and renamed, so a good model is never
+  replaced by a broken one.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from usseg.atomic import atomic_write_bytes
+from usseg.cli_util import UsageError
+from usseg.inference import INPUT_NAME, METADATA_KEY, MODEL_FORMAT, OUTPUT_NAME
+from usseg.model import ModelConfigError, UNet, UNetConfig
+
+from .checkpoint import CheckpointError, load_checkpoint
+
+OPSET = 17
+VERIFY_BATCHES = (1, 2, 10)
+TOLERANCE = 1e-4
+
+
+class ExportError(UsageError):
+    """Export failed verification or could not run; no file was written."""
+
+
+def model_from_checkpoint(ckpt: dict, path: str = "checkpoint") -> UNet:
+    try:
+        model = UNet(UNetConfig.from_dict(dict(ckpt["model_config"])))
+        model.load_state_dict(ckpt["model"])
+    except (ModelConfigError, RuntimeError, TypeError) as e:
+        raise CheckpointError(f"{path}: weights do not fit the stored model config ({str(e).splitlines()[0][:160]})") from e
+    return model.eval()
+
+
+def build_metadata(ckpt: dict) -> dict:
+    return {
+        "format": MODEL_FORMAT,
+        "version": 1,
+        "input_hw": [int(v) for v in ckpt["input_hw"]],
+        "pixel_spacing_mm": ckpt.get("pixel_spacing_mm"),
+        "normalisation": ckpt.get("normalisation", {"scale": 1.0 / 255.0, "offset": 0.0}),
+        "threshold": float(ckpt.get("threshold", 0.5)),
+        "preset": ckpt.get("preset"),
+        "model_config": ckpt["model_config"],
+        "data_manifest_hash": ckpt.get("data_manifest_hash"),
+        "trained_steps": ckpt.get("step"),
+        "best_val_dice": ckpt.get("best_dice"),
+        "opset": OPSET,
+        "torch_version": torch.__version__,
+        "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def _ort_session(data: bytes, threads: int = 2):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    return ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
+
+
+def verify(model: UNet, onnx_bytes: bytes, input_hw, batches=VERIFY_BATCHES, seed: int = 0) -> dict[int, float]:
+    """Max abs logit difference ORT vs PyTorch for each batch size."""
+    sess = _ort_session(onnx_bytes)
+    g = torch.Generator().manual_seed(seed)
+    diffs = {}
+    for b in batches:
+        x = torch.rand(b, 1, *input_hw, generator=g)
+        # near-constant dark frames: low variance magnifies normalisation error
+        x[b // 2:] = 0.02 + 1e-3 * torch.rand(b - b // 2, 1, *input_hw, generator=g)
+        with torch.no_grad():
+            ref = model(x).numpy()
+        out = sess.run(None, {INPUT_NAME: x.numpy()})[0]
+        if out.shape != ref.shape:
+            diffs[b] = float("inf")
+        else:
+            diffs[b] = float(np.abs(out - ref).max())
+    return diffs
+
+
+def to_onnx_bytes(model: UNet, input_hw, metadata: dict) -> bytes:
+    import onnx
+
+    x = torch.rand(2, 1, *input_hw)
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            model, (x,), buf, input_names=[INPUT_NAME], output_names=[OUTPUT_NAME], opset_version=OPSET,
+            dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}}, dynamo=False,
+        )
+    proto = onnx.load_from_string(buf.getvalue())
+    onnx.checker.check_model(proto)
+    del proto.metadata_props[:]
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = METADATA_KEY, json.dumps(metadata)
+    proto.producer_name = "usseg"
+    return proto.SerializeToString()
+
+
+def export_checkpoint(
+    checkpoint: str | os.PathLike, out: str | os.PathLike, tolerance: float = TOLERANCE, log=print
+) -> dict:
+    """Export, verify and atomically write; returns the embedded metadata."""
+    checkpoint, out = Path(checkpoint), Path(out)
+    if out.suffix.lower() != ".onnx":
+        raise UsageError(f"--out {out}: the model file name must end in .onnx")
+    ckpt = load_checkpoint(checkpoint)
+    model = model_from_checkpoint(ckpt, str(checkpoint))
+    input_hw = tuple(int(v) for v in ckpt["input_hw"])
+    if input_hw[0] % model.size_divisor or input_hw[1] % model.size_divisor:
+        raise ExportError(f"{checkpoint}: input size {input_hw} is not divisible by {model.size_divisor}")
+    meta = build_metadata(ckpt)
+    data = to_onnx_bytes(model, input_hw, meta)
+    diffs = verify(model, data, input_hw)
+    for b, d in diffs.items():
+        log(f"verify batch {b:2d}: max |logit(onnxruntime) - logit(torch)| = {d:.2e}")
+    worst = max(diffs.values())
+    if not worst <= tolerance:
+        raise ExportError(
+            f"{out}: not written: onnxruntime differs from PyTorch by {worst:.2e} > {tolerance:.0e} (max abs logit)"
+        )
+    meta["verification"] = {"max_abs_logit_diff": {str(b): d for b, d in diffs.items()}, "tolerance": tolerance}
+    data = _restamp(data, meta)
+    atomic_write_bytes(out, data)
+    log(f"wrote {out} ({len(data) / 1e6:.1f} MB, opset {OPSET}, dynamic batch, preset {meta['preset']})")
+    return meta
+
+
+def _restamp(data: bytes, meta: dict) -> bytes:
+    import onnx
+
+    proto = onnx.load_from_string(data)
+    for p in proto.metadata_props:
+        if p.key == METADATA_KEY:
+            p.value = json.dumps(meta)
+    return proto.SerializeToString()
