@@ -13,6 +13,8 @@ from usseg.cli_util import run_cli
 
 COMMANDS = [
     "data_tools.simulate",
+    "data_tools.import_images",
+    "data_tools.import_mcap",
 ]
 
 

@@ -1,0 +1,162 @@
+"""``usseg-data import-images FOLDER --out DIR [--masks FOLDER]``: a folder (or zip) of frames.
+
+Recordings are told apart by a CSV (``--groups-csv``, e.g. the carotid set's
+manifest.csv with ``file`` and ``sequence`` columns) or by the file name
+("NAME_slice_123.png" -> recording NAME). Frames keep their order within a
+recording (natural sort of the trailing number). The crop is found once per
+recording. Masks (same stem) are optional; bad ones are skipped with a reason.
+"""
+
+from __future__ import annotations
+
+import csv
+import re
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from usseg.cli_util import UsageError
+from usseg.dataset import IMAGE_EXTENSIONS
+
+from .crop import Cropper
+from .importing import StagedDataset, add_common_import_args, recording_from_name, safe_extract_zip, to_gray
+
+
+def _natural_key(p: Path):
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.stem)]
+
+
+def _list(folder: Path) -> list[Path]:
+    return sorted((p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS
+                   and not p.name.startswith(".")), key=_natural_key)
+
+
+def _read_groups(csv_path: Path, name_col: str, group_col: str, subject_col: str | None) -> dict[str, tuple[str, str | None]]:
+    with open(csv_path, newline="", encoding="utf-8") as f:
+        reader = csv.DictReader(f)
+        cols = reader.fieldnames or []
+        for c in (name_col, group_col) + ((subject_col,) if subject_col else ()):
+            if c not in cols:
+                raise UsageError(f"{csv_path}: no column {c!r} (columns: {', '.join(cols)})")
+        return {Path(r[name_col]).stem: (r[group_col], r[subject_col] if subject_col else None) for r in reader}
+
+
+def _read_mask(path: Path, shape: tuple[int, int], binarize: bool) -> tuple[np.ndarray | None, str | None]:
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        return None, "mask file unreadable (corrupt or not an image)"
+    m = to_gray(raw)
+    if m.shape != shape:
+        return None, f"mask is {m.shape[1]}x{m.shape[0]} but its image is {shape[1]}x{shape[0]}"
+    vals = np.unique(m)
+    if np.isin(vals, (0, 255)).all() or np.isin(vals, (0, 1)).all():
+        return (m > 0).astype(np.uint8), None
+    if binarize:
+        return (m >= 128).astype(np.uint8), None
+    return None, f"non-binary mask ({len(vals)} grey levels); pass --binarize-masks to threshold at 128"
+
+
+def run(args) -> int:
+    src = Path(args.folder)
+    tmp = None
+    if src.is_file() and src.suffix.lower() == ".zip":
+        tmp = tempfile.TemporaryDirectory(prefix="usseg-zip-")
+        safe_extract_zip(src, Path(tmp.name))
+        folder = Path(tmp.name)
+    elif src.is_dir():
+        folder = src
+    else:
+        raise UsageError(f"{src}: no such folder or .zip")
+    try:
+        files = _list(folder)
+        mask_dir = Path(args.masks) if args.masks else None
+        if mask_dir is not None:
+            if not mask_dir.is_dir():
+                raise UsageError(f"--masks {mask_dir}: no such folder")
+            files = [f for f in files if mask_dir.resolve() not in f.resolve().parents]
+            masks = {p.stem: p for p in _list(mask_dir)}
+        if not files:
+            raise UsageError(f"{src}: no images ({', '.join(IMAGE_EXTENSIONS)}) found")
+        groups = (_read_groups(Path(args.groups_csv), args.name_column, args.group_column, args.subject_column)
+                  if args.groups_csv else {})
+        by_rec: dict[str, list[Path]] = {}
+        subject_of: dict[str, str | None] = {}
+        for f in files:
+            if args.recording:
+                rec = args.recording
+            elif f.stem in groups:
+                rec, subject_of[f.stem] = groups[f.stem]
+            else:
+                rec = recording_from_name(f.stem)
+            by_rec.setdefault(rec, []).append(f)
+        info = {"kind": "images", "source": str(src.resolve()), "masks": str(mask_dir.resolve()) if mask_dir else None,
+                "crop": args.crop if isinstance(args.crop, str) else args.crop.as_list()}
+        with StagedDataset(args.out, args.size, args.spacing_mm, args.depth_mm, info) as ds:
+            bar = tqdm(total=len(files), desc="import-images", unit="frame", disable=None)
+            for rec, rec_files in by_rec.items():
+                cropper = Cropper(args.crop)
+                loaded = []
+                for f in rec_files:
+                    raw = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+                    if raw is None:
+                        ds.report.skip(f, "unreadable image (corrupt or not an image)")
+                        continue
+                    try:
+                        img = to_gray(raw)
+                    except UsageError as e:
+                        ds.report.skip(f, str(e))
+                        continue
+                    loaded.append((f, img))
+                shapes = {im.shape for _, im in loaded}
+                for f, img in loaded[:10]:
+                    if img.shape == loaded[0][1].shape:
+                        cropper.feed(img)
+                for i, (f, img) in enumerate(loaded):
+                    bar.update(1)
+                    mask = None
+                    if mask_dir is not None:
+                        mp = masks.get(f.stem)
+                        if mp is None:
+                            ds.report.skip(f, f"no mask named {f.stem}.* in {mask_dir}")
+                            continue
+                        mask, why = _read_mask(mp, img.shape, args.binarize_masks)
+                        if why:
+                            ds.report.skip(mp, why)
+                            continue
+                    if len(shapes) > 1 and img.shape != loaded[0][1].shape and args.crop == "auto":
+                        c = Cropper("auto")
+                        c.feed(img)
+                        ci, cm = c(img, mask)
+                        box = c.box
+                    else:
+                        ci, cm = cropper(img, mask)
+                        box = cropper.box
+                    row = {"recording": rec, "sweep_id": rec, "frame_index": i,
+                           "subject": args.subject or subject_of.get(f.stem),
+                           "source": {"file": str(f.resolve()) if tmp is None else f"{src.resolve()}!{f.relative_to(folder)}",
+                                      "mask": str(masks[f.stem].resolve()) if mask_dir is not None else None}}
+                    ds.add(f.stem, ci, cm, row, box)
+            bar.close()
+            report = ds.commit()
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    report.print(args.out)
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("import-images", help="import a folder or zip of frames (with optional masks)",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("folder", help="folder of images, or a .zip of one")
+    p.add_argument("--masks", default=None, help="folder of masks with the same stems (0/255 or 0/1)")
+    p.add_argument("--binarize-masks", action="store_true", help="threshold grey masks at 128 instead of skipping them")
+    p.add_argument("--groups-csv", default=None, help="CSV mapping file names to recordings (and subjects)")
+    p.add_argument("--name-column", default="file")
+    p.add_argument("--group-column", default="sequence")
+    p.add_argument("--subject-column", default=None)
+    add_common_import_args(p)
+    p.set_defaults(func=run)

@@ -1,0 +1,346 @@
+"""``usseg-data import-mcap BAG --out DIR``: a ROS 2 MCAP bag -> dataset frames with probe poses.
+
+Images come from a ``sensor_msgs/msg/Image`` or ``sensor_msgs/msg/CompressedImage``
+topic and the probe pose from a ``geometry_msgs/msg/PoseStamped`` topic or from
+``/tf`` (+ ``/tf_static``, chained from the base frame to the probe frame); topics
+are found by message type unless given. Reading is streamed: poses (a few numbers
+per message) are read in a first pass, then images one at a time, so memory does
+not grow with the bag's length. Each frame gets the pose nearest in time; the gap
+is recorded and frames with no pose within ``--pose-tolerance-ms`` are flagged
+(``pose_ok: false``). A new sweep starts where time or pose jumps.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from usseg import ros2_msgs as rm
+from usseg.cli_util import UsageError
+
+from .crop import Cropper
+from .importing import StagedDataset, add_common_import_args, safe_name
+
+_READ_ERRORS = (struct.error, EOFError, ValueError, KeyError, IndexError, OSError)
+
+
+def _mcap_errors():
+    from mcap.exceptions import McapError
+
+    try:
+        from mcap.data_stream import EndOfFile  # type: ignore
+    except ImportError:  # pragma: no cover
+        EndOfFile = EOFError
+    return (McapError, EndOfFile) + _READ_ERRORS
+
+
+@dataclass(frozen=True)
+class SweepSplit:
+    """When consecutive frames start a new sweep."""
+
+    max_gap_s: float = 0.5
+    max_jump_mm: float = 10.0
+    max_jump_deg: float = 20.0
+
+
+class BagReader:
+    """Opens a bag once per pass; turns damage into a clear error (or, with salvage, an early stop)."""
+
+    def __init__(self, path: Path, salvage: bool):
+        from mcap.reader import NonSeekingReader, SeekingReader
+
+        self.path = Path(path)
+        self.salvage = salvage
+        self.damage: str | None = None
+        if not self.path.is_file():
+            raise UsageError(f"{self.path}: no such bag file")
+        errors = _mcap_errors()
+        with open(self.path, "rb") as f:
+            try:
+                r = SeekingReader(f)
+                self.summary = r.get_summary()
+            except errors as e:
+                self.summary = None
+                self._check_magic()
+                if not salvage:
+                    raise UsageError(
+                        f"{self.path}: truncated or corrupt MCAP ({type(e).__name__}: {e or 'no footer'}); "
+                        "re-run with --salvage to import the complete messages before the damage") from e
+                self.damage = f"no valid summary/footer ({type(e).__name__})"
+        self._NonSeeking, self._Seeking = NonSeekingReader, SeekingReader
+        self.topics: dict[str, str] = {}
+        self.counts: dict[str, int] = {}
+        if self.summary is not None:
+            for ch in self.summary.channels.values():
+                sch = self.summary.schemas.get(ch.schema_id)
+                self.topics[ch.topic] = sch.name if sch else ""
+            if self.summary.statistics:
+                for cid, n in self.summary.statistics.channel_message_counts.items():
+                    self.counts[self.summary.channels[cid].topic] = n
+        else:
+            for schema, channel, _ in self.iter_raw(None):
+                self.topics.setdefault(channel.topic, schema.name if schema else "")
+                self.counts[channel.topic] = self.counts.get(channel.topic, 0) + 1
+
+    def _check_magic(self) -> None:
+        with open(self.path, "rb") as f:
+            head = f.read(8)
+        if head != b"\x89MCAP0\r\n":
+            raise UsageError(f"{self.path}: not an MCAP file (bad magic bytes); rosbag2 .db3 bags need converting: "
+                             "`ros2 bag convert` or `mcap convert`")
+
+    def iter_raw(self, topics):
+        """(schema, channel, message) in log-time order (file order when salvaging)."""
+        errors = _mcap_errors()
+        with open(self.path, "rb") as f:
+            reader = self._Seeking(f) if self.summary is not None else self._NonSeeking(f)
+            it = reader.iter_messages(topics=topics, log_time_order=self.summary is not None)
+            while True:
+                try:
+                    item = next(it)
+                except StopIteration:
+                    return
+                except errors as e:
+                    if not self.salvage:
+                        raise UsageError(
+                            f"{self.path}: corrupt MCAP data ({type(e).__name__}: {e}); re-run with --salvage to "
+                            "import the messages before the damage") from e
+                    self.damage = f"read stopped at damaged data ({type(e).__name__}: {e})"
+                    return
+                yield item
+
+
+def _decoder(cache: dict, schema):
+    from mcap_ros2.decoder import DecoderFactory
+
+    if schema.id not in cache:
+        factory = cache.setdefault("_factory", DecoderFactory())
+        cache[schema.id] = factory.decoder_for("cdr", schema)
+    return cache[schema.id]
+
+
+def _pick_topic(bag: BagReader, wanted: str | None, types: tuple[str, ...], what: str) -> str | None:
+    if wanted:
+        if wanted not in bag.topics:
+            raise UsageError(f"{bag.path}: no topic {wanted!r}; topics: " + ", ".join(f"{t} ({s})" for t, s in bag.topics.items()))
+        if bag.topics[wanted] not in types:
+            raise UsageError(f"{bag.path}: topic {wanted} carries {bag.topics[wanted]}, not a {what} type ({', '.join(types)})")
+        return wanted
+    found = [t for t, s in bag.topics.items() if s in types]
+    if not found:
+        return None
+    found.sort(key=lambda t: (-bag.counts.get(t, 0), t))
+    return found[0]
+
+
+class PoseTrack:
+    """Probe poses over time (4x4 mm), looked up nearest in time."""
+
+    def __init__(self, times_ns: np.ndarray, mats: np.ndarray, source: str):
+        order = np.argsort(times_ns, kind="stable")
+        self.t = np.asarray(times_ns, np.int64)[order]
+        self.T = np.asarray(mats, float)[order]
+        self.source = source
+
+    def nearest(self, t_ns: int) -> tuple[np.ndarray | None, float | None]:
+        if self.t.size == 0:
+            return None, None
+        i = int(np.searchsorted(self.t, t_ns))
+        cands = [j for j in (i - 1, i) if 0 <= j < self.t.size]
+        j = min(cands, key=lambda k: abs(int(self.t[k]) - t_ns))
+        return self.T[j], abs(int(self.t[j]) - t_ns) / 1e6
+
+
+def _read_pose_stamped(bag: BagReader, topic: str) -> PoseTrack:
+    cache: dict = {}
+    ts, Ts = [], []
+    for schema, _ch, msg in bag.iter_raw([topic]):
+        dec = _decoder(cache, schema)(msg.data)
+        t = rm.stamp_ns(dec.header.stamp) or msg.log_time
+        ts.append(t)
+        Ts.append(rm.pose_to_matrix_mm(dec.pose))
+    return PoseTrack(np.array(ts, np.int64), np.array(Ts).reshape(-1, 4, 4), f"{topic} (PoseStamped)")
+
+
+def _read_tf(bag: BagReader, probe_frame: str | None, base_frame: str | None, image_frame: str | None) -> PoseTrack:
+    """Chain /tf_static and /tf links from base to probe, sampled at the probe link's times."""
+    cache: dict = {}
+    links: dict[str, dict] = {}  # child -> {parent, t: [], T: [], static}
+    topics = [t for t, s in bag.topics.items() if s == rm.TF_MESSAGE]
+    for schema, ch, msg in bag.iter_raw(topics):
+        dec = _decoder(cache, schema)(msg.data)
+        static = ch.topic.endswith("tf_static")
+        for tr in dec.transforms:
+            child, parent = tr.child_frame_id.lstrip("/"), tr.header.frame_id.lstrip("/")
+            link = links.setdefault(child, {"parent": parent, "t": [], "T": [], "static": static})
+            link["t"].append(rm.stamp_ns(tr.header.stamp) or msg.log_time)
+            link["T"].append(rm.transform_to_matrix_mm(tr.transform))
+    if not links:
+        raise UsageError(f"{bag.path}: /tf has no transforms")
+    frames = sorted(set(links) | {v["parent"] for v in links.values()})
+    if probe_frame is None:
+        if image_frame and image_frame in links:
+            probe_frame = image_frame
+        else:
+            cands = [c for c in links if "probe" in c.lower()]
+            if len(cands) != 1:
+                raise UsageError(f"{bag.path}: cannot tell the probe frame in /tf; pass --probe-frame (frames: {', '.join(frames)})")
+            probe_frame = cands[0]
+    if probe_frame not in links:
+        raise UsageError(f"{bag.path}: frame {probe_frame!r} is not a child in /tf (frames: {', '.join(frames)})")
+    chain, f = [], probe_frame
+    while f in links and f != base_frame:
+        chain.append(f)
+        f = links[f]["parent"]
+        if len(chain) > 50:
+            raise UsageError(f"{bag.path}: /tf has a loop above {probe_frame}")
+    if base_frame is not None and f != base_frame:
+        raise UsageError(f"{bag.path}: {base_frame!r} is not above {probe_frame!r} in /tf (root is {f!r})")
+    base = f
+    tracks = {c: PoseTrack(np.array(links[c]["t"], np.int64), np.array(links[c]["T"]), c) for c in chain}
+    dynamic = [c for c in chain if not links[c]["static"]]
+    ref = tracks[dynamic[0]] if dynamic else tracks[chain[0]]
+    out = []
+    for t in ref.t:
+        T = np.eye(4)
+        for c in reversed(chain):  # base -> ... -> probe
+            T = T @ tracks[c].nearest(int(t))[0]
+        out.append(T)
+    return PoseTrack(ref.t, np.array(out), f"/tf {base} -> {probe_frame}")
+
+
+def _rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (np.trace(Ra[:3, :3].T @ Rb[:3, :3]) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def run(args) -> int:
+    bag = BagReader(Path(args.bag), args.salvage)
+    image_topic = _pick_topic(bag, args.image_topic, rm.IMAGE_TYPES, "image")
+    if image_topic is None:
+        listed = ", ".join(f"{t} ({s})" for t, s in bag.topics.items()) or "none"
+        raise UsageError(f"{bag.path}: no image topic (sensor_msgs/msg/Image or CompressedImage); topics: {listed}")
+    image_type = bag.topics[image_topic]
+    cache: dict = {}
+
+    # Peek at the first image for its frame_id (the probe frame in /tf, usually).
+    image_frame = None
+    for schema, _ch, msg in bag.iter_raw([image_topic]):
+        try:
+            image_frame = _decoder(cache, schema)(msg.data).header.frame_id.lstrip("/") or None
+        except Exception:  # noqa: BLE001 - a bad first message is reported in the main pass
+            pass
+        break
+
+    track: PoseTrack | None = None
+    if args.no_pose:
+        pose_topic = None
+    else:
+        pose_topic = _pick_topic(bag, args.pose_topic, rm.POSE_TYPES, "pose")
+        if pose_topic is None:
+            print(f"warning: {bag.path}: no pose topic (PoseStamped or /tf); frames get no pose")
+        elif bag.topics[pose_topic] == rm.POSE_STAMPED:
+            track = _read_pose_stamped(bag, pose_topic)
+        else:
+            track = _read_tf(bag, args.probe_frame, args.base_frame, image_frame)
+
+    recording = safe_name(args.recording or bag.path.stem)
+    split = SweepSplit(args.max_gap_s, args.max_jump_mm, args.max_jump_deg)
+    info = {"kind": "mcap", "source": str(bag.path.resolve()), "image_topic": image_topic,
+            "pose_source": track.source if track else None, "pose_tolerance_ms": args.pose_tolerance_ms,
+            "crop": args.crop if isinstance(args.crop, str) else args.crop.as_list()}
+    cropper = Cropper(args.crop)
+    pending: list[tuple] = []
+    state = {"sweep": 0, "prev_t": None, "prev_T": None, "t0": None, "index": 0}
+
+    with StagedDataset(args.out, args.size, args.spacing_mm, args.depth_mm, info) as ds:
+        def emit(img, t_ns, log_ns, seq):
+            i = state["index"]
+            state["index"] += 1
+            T, gap_ms = track.nearest(t_ns) if track else (None, None)
+            pose_ok = gap_ms is not None and gap_ms <= args.pose_tolerance_ms
+            if state["t0"] is None:
+                state["t0"] = t_ns
+            reason = None
+            if state["prev_t"] is not None:
+                if (t_ns - state["prev_t"]) / 1e9 > split.max_gap_s:
+                    reason = "time gap"
+                elif pose_ok and state["prev_T"] is not None:
+                    if np.linalg.norm(T[:3, 3] - state["prev_T"][:3, 3]) > split.max_jump_mm:
+                        reason = "pose jump"
+                    elif _rotation_deg(T, state["prev_T"]) > split.max_jump_deg:
+                        reason = "rotation jump"
+            if reason:
+                state["sweep"] += 1
+            state["prev_t"] = t_ns
+            if pose_ok:
+                state["prev_T"] = T
+            ci, _ = cropper(img)
+            row = {"recording": recording, "sweep_id": f"{recording}_s{state['sweep']:02d}", "frame_index": i,
+                   "subject": args.subject, "t_s": round((t_ns - state["t0"]) / 1e9, 6), "stamp_ns": int(t_ns),
+                   "sweep_break": reason,
+                   "T_base_probe_mm": None if T is None or not pose_ok else np.round(T, 6).tolist(),
+                   "pose_gap_ms": None if gap_ms is None else round(gap_ms, 3), "pose_ok": bool(pose_ok),
+                   "source": {"file": str(bag.path.resolve()), "topic": image_topic, "log_time_ns": int(log_ns),
+                              "sequence": int(seq)}}
+            ds.add(f"{recording}_{i:06d}", ci, None, row, cropper.box)
+
+        total = bag.counts.get(image_topic)
+        for schema, _ch, msg in tqdm(bag.iter_raw([image_topic]), total=total, desc="import-mcap",
+                                     unit="frame", disable=None):
+            item = f"{image_topic}@{msg.log_time}"
+            try:
+                dec = _decoder(cache, schema)(msg.data)
+                if image_type == rm.IMAGE:
+                    img = rm.to_gray_u8(rm.decode_image(dec), dec.encoding)
+                else:
+                    img = rm.decode_compressed_image(dec)
+            except rm.UnsupportedEncoding as e:
+                ds.report.skip(item, str(e))
+                continue
+            except Exception as e:  # noqa: BLE001 - one bad message is a listed skip, not a crash
+                ds.report.skip(item, f"undecodable message ({type(e).__name__}: {e})")
+                continue
+            t_ns = rm.stamp_ns(dec.header.stamp) or msg.log_time
+            if not cropper._decided and len(pending) < cropper.n_probe:
+                cropper.feed(img)
+                pending.append((img, t_ns, msg.log_time, msg.sequence))
+                continue
+            for p in pending:
+                emit(*p)
+            pending.clear()
+            emit(img, t_ns, msg.log_time, msg.sequence)
+        for p in pending:
+            emit(*p)
+        if bag.damage:
+            ds.report.skip(str(bag.path), f"salvaged: {bag.damage}")
+        report = ds.commit()
+    n_flag = sum(1 for r in ds.rows if not r["pose_ok"])
+    report.print(args.out)
+    sweeps = len({r["sweep_id"] for r in ds.rows})
+    print(f"  {sweeps} sweep(s); {n_flag} frame(s) without a pose within {args.pose_tolerance_ms:g} ms"
+          + (f" (pose from {track.source})" if track else ""))
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("import-mcap", help="import a ROS 2 MCAP bag (images + probe pose)",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("bag", help="the .mcap file")
+    p.add_argument("--image-topic", default=None, help="default: the Image/CompressedImage topic with most messages")
+    p.add_argument("--pose-topic", default=None, help="PoseStamped topic or /tf (default: found by type)")
+    p.add_argument("--no-pose", action="store_true", help="ignore poses")
+    p.add_argument("--probe-frame", default=None, help="probe frame in /tf (default: the image's frame_id)")
+    p.add_argument("--base-frame", default=None, help="base frame in /tf (default: the root above the probe)")
+    p.add_argument("--pose-tolerance-ms", type=float, default=50.0, help="flag frames with no pose this close in time")
+    p.add_argument("--max-gap-s", type=float, default=SweepSplit.max_gap_s, help="new sweep after a time gap this long")
+    p.add_argument("--max-jump-mm", type=float, default=SweepSplit.max_jump_mm, help="new sweep after a probe jump this far")
+    p.add_argument("--max-jump-deg", type=float, default=SweepSplit.max_jump_deg, help="new sweep after a rotation this large")
+    p.add_argument("--salvage", action="store_true", help="import what precedes damage in a truncated/corrupt bag")
+    add_common_import_args(p)
+    p.set_defaults(func=run)

@@ -1,0 +1,281 @@
+"""Shared machinery of the importers: stage, resample, record provenance, then move.
+
+Every importer writes its frames into a staging folder next to the target
+(same file system, so the final move is a rename). Only when the whole source
+has been read without error are the frames moved into the target, image first
+and mask last (a mask marks a complete frame), and the manifest rewritten
+last. A crash or a bad file therefore never leaves partial frames in an
+existing dataset. Frame names derive only from the source (recording + index),
+and the manifest holds no wall-clock times, so re-running the same import
+gives the same dataset (idempotent).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import sys
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from usseg.cli_util import UsageError
+from usseg.dataset import (
+    IMAGE_DIR,
+    MANIFEST_NAME,
+    MASK_DIR,
+    DatasetError,
+    read_manifest,
+    resize_pair,
+    write_frame,
+    write_manifest,
+)
+
+from .crop import CropBox, parse_box
+
+_SAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def safe_name(text: str) -> str:
+    """A file-name-safe frame name (letters, digits, . _ -)."""
+    s = _SAFE.sub("_", str(text)).strip("._")
+    return s or "frame"
+
+
+def parse_size(text: str) -> tuple[int, int] | None:
+    """'256x256' (W x H) -> (H, W); 'native' -> None (keep the cropped size)."""
+    if text == "native":
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--size {text!r}: expected WxH such as 256x256, or 'native'") from None
+    if w < 8 or h < 8:
+        raise argparse.ArgumentTypeError(f"--size {text!r}: at least 8x8")
+    return h, w
+
+
+def parse_spacing(text: str) -> tuple[float, float]:
+    try:
+        parts = [float(v) for v in text.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2 or min(parts) <= 0:
+        raise argparse.ArgumentTypeError(f"--spacing-mm {text!r}: expected LATERAL,AXIAL mm per source pixel (> 0)")
+    return parts[0], parts[1]
+
+
+def parse_crop(text: str):
+    return text if text in ("auto", "none") else parse_box(text)
+
+
+def add_common_import_args(p: argparse.ArgumentParser) -> None:
+    """Flags every importer shares: output, size, crop, spacing."""
+    p.add_argument("--out", required=True, type=Path, help="dataset folder (created, or added to)")
+    p.add_argument("--size", type=parse_size, default=(256, 256), metavar="WxH",
+                   help="resample frames to this size (default 256x256, the paper's; 'native' keeps the crop)")
+    p.add_argument("--crop", type=parse_crop, default="auto", metavar="auto|none|x0,y0,x1,y1",
+                   help="ultrasound region: found automatically (default), none, or a pixel box of the source")
+    sp = p.add_mutually_exclusive_group()
+    sp.add_argument("--spacing-mm", type=parse_spacing, default=None, metavar="LAT,AX",
+                    help="source pixel spacing in mm (lateral, axial)")
+    sp.add_argument("--depth-mm", type=float, default=None,
+                    help="imaging depth shown by the cropped region (square source pixels assumed)")
+    p.add_argument("--recording", default=None, help="recording name to record (default: from the source name)")
+    p.add_argument("--subject", default=None, help="subject id to record in every row (for --by subject splits)")
+
+
+@dataclass
+class Skip:
+    """A source item that was not imported, and why."""
+
+    item: str
+    reason: str
+
+
+@dataclass
+class ImportReport:
+    written: int = 0
+    skipped: list[Skip] = field(default_factory=list)
+
+    def skip(self, item: str, reason: str) -> None:
+        self.skipped.append(Skip(str(item), reason))
+
+    def print(self, out: Path, file=None) -> None:
+        file = file or sys.stdout
+        print(f"{out}: {self.written} frames written, {len(self.skipped)} skipped", file=file)
+        for s in self.skipped[:50]:
+            print(f"  skipped {s.item}: {s.reason}", file=file)
+        if len(self.skipped) > 50:
+            print(f"  ... and {len(self.skipped) - 50} more (see {MANIFEST_NAME} 'skipped')", file=file)
+
+
+class StagedDataset:
+    """Write frames into a staging folder; ``commit`` moves them into ``out`` (see module doc)."""
+
+    def __init__(self, out: Path, size_hw: tuple[int, int] | None, spacing_mm=None, depth_mm=None,
+                 import_info: dict | None = None):
+        self.out = Path(out)
+        self.existing = read_manifest(self.out) if self.out.is_dir() else None
+        if self.out.exists() and not self.out.is_dir():
+            raise UsageError(f"{self.out}: exists and is not a folder")
+        if self.out.is_dir() and self.existing is None and any(self.out.iterdir()):
+            if not ((self.out / IMAGE_DIR).is_dir() and (self.out / MASK_DIR).is_dir()):
+                raise UsageError(f"{self.out}: folder exists, is not empty and is not a dataset; choose another --out")
+        if self.existing and size_hw is not None:
+            have = self.existing.get("image_size_hw")
+            if have and tuple(have) != tuple(size_hw):
+                raise UsageError(
+                    f"{self.out}: dataset frames are {have[1]}x{have[0]} but --size asks {size_hw[1]}x{size_hw[0]}; "
+                    "use the dataset's size or another --out")
+        self.size_hw = size_hw
+        self.spacing_mm = spacing_mm
+        self.depth_mm = depth_mm
+        self.import_info = import_info or {}
+        self.rows: list[dict] = []
+        self.names: set[str] = set()
+        self.report = ImportReport()
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.stage = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.staging-", dir=self.out.parent))
+        (self.stage / IMAGE_DIR).mkdir()
+        (self.stage / MASK_DIR).mkdir()
+
+    # -- context manager: the staging folder never outlives the import
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        shutil.rmtree(self.stage, ignore_errors=True)
+        return False
+
+    def source_spacing(self, crop_hw: tuple[int, int]) -> tuple[float, float] | None:
+        if self.spacing_mm is not None:
+            return tuple(self.spacing_mm)
+        if self.depth_mm is not None:
+            s = self.depth_mm / crop_hw[0]
+            return (s, s)
+        return None
+
+    def add(self, name: str, image: np.ndarray, mask01: np.ndarray | None, row: dict,
+            crop_box: CropBox | None = None) -> str:
+        """Resample and stage one frame; returns its name. ``mask01`` None = not yet labelled."""
+        name = safe_name(name)
+        if name in self.names:
+            raise DatasetError(f"{name}: two source frames map to the same name; pass --recording to tell them apart")
+        self.names.add(name)
+        h0, w0 = image.shape
+        labelled = mask01 is not None
+        mask = (mask01 > 0).astype(np.uint8) if labelled else np.zeros_like(image, np.uint8)
+        if self.size_hw is not None:
+            image, mask = resize_pair(image, mask, self.size_hw)
+        h, w = image.shape
+        src_sp = self.source_spacing((h0, w0))
+        spacing = None if src_sp is None else [round(src_sp[0] * w0 / w, 6), round(src_sp[1] * h0 / h, 6)]
+        write_frame(self.stage, name, image, mask)
+        full = {
+            "name": name,
+            **row,
+            "source_size_wh": [w0, h0] if crop_box is None else [crop_box.width_px, crop_box.height_px],
+            "crop_box": None if crop_box is None else crop_box.as_list(),
+            "pixel_spacing_mm": spacing,
+            "labelled": labelled,
+            "has_vessel": bool(mask.any()),
+        }
+        self.rows.append(full)
+        self.report.written += 1
+        return name
+
+    def commit(self) -> ImportReport:
+        """Move staged frames into ``out`` and write the manifest (last)."""
+        if not self.rows:
+            reasons = "; ".join(f"{s.item}: {s.reason}" for s in self.report.skipped[:3])
+            raise UsageError(f"nothing to import into {self.out}" + (f" (skipped {reasons})" if reasons else ""))
+        info = dict(self.existing or {})
+        info.pop("frames", None)
+        rows_by_name = {r["name"]: r for r in (self.existing or {}).get("frames", [])}
+        for r in self.rows:
+            old = rows_by_name.get(r["name"])
+            if old is not None and "split" in old and "split" not in r:
+                r["split"] = old["split"]  # keep an existing split assignment on re-import
+            rows_by_name[r["name"]] = r
+        if self.size_hw is not None:
+            info["image_size_hw"] = list(self.size_hw)
+        spacings = {tuple(r["pixel_spacing_mm"]) if r.get("pixel_spacing_mm") else None for r in rows_by_name.values()}
+        if len(spacings) == 1 and None not in spacings:
+            info["pixel_spacing_mm"] = list(next(iter(spacings)))
+        else:
+            info.pop("pixel_spacing_mm", None)  # differs between frames: per-row spacing only
+        imports = [i for i in info.get("imports", []) if i != self.import_info]
+        info["imports"] = imports + [self.import_info]
+        skipped = [{"item": s.item, "reason": s.reason} for s in self.report.skipped]
+        if skipped:
+            info["skipped"] = skipped
+        else:
+            info.pop("skipped", None)
+        if self.existing is None and not self.out.exists():
+            write_manifest(self.stage, info, list(rows_by_name.values()))
+            os.replace(self.stage, self.out)
+            self.stage.mkdir()  # so __exit__'s cleanup has something harmless to remove
+            return self.report
+        (self.out / IMAGE_DIR).mkdir(parents=True, exist_ok=True)
+        (self.out / MASK_DIR).mkdir(parents=True, exist_ok=True)
+        for r in self.rows:
+            n = r["name"]
+            os.replace(self.stage / IMAGE_DIR / f"{n}.png", self.out / IMAGE_DIR / f"{n}.png")
+            os.replace(self.stage / MASK_DIR / f"{n}.png", self.out / MASK_DIR / f"{n}.png")
+        write_manifest(self.out, info, list(rows_by_name.values()))
+        return self.report
+
+
+def recording_from_name(stem: str) -> str:
+    """'202201121748100022VAS_slice_1069' -> '202201121748100022VAS'; 'scan3_frame0012' -> 'scan3'."""
+    m = re.match(r"^(.*?)[_\-. ]*(?:slice|frame|img|image|im)?[_\-. ]*\d+$", stem, re.IGNORECASE)
+    if m and m.group(1):
+        return m.group(1)
+    return stem
+
+
+def safe_extract_zip(zip_path: Path, dest: Path) -> list[Path]:
+    """Extract a zip refusing any member that would land outside ``dest`` (zip-slip) or is a link."""
+    dest = Path(dest).resolve()
+    try:
+        zf = zipfile.ZipFile(zip_path)
+    except zipfile.BadZipFile as e:
+        raise UsageError(f"{zip_path}: not a readable zip file ({e})") from e
+    out = []
+    with zf:
+        for info in zf.infolist():
+            name = info.filename
+            target = (dest / name).resolve()
+            if name.startswith(("/", "\\")) or ".." in Path(name).parts or not target.is_relative_to(dest):
+                raise UsageError(f"{zip_path}: member {name!r} would be written outside the target folder; refusing the whole archive")
+            if (info.external_attr >> 16) & 0o170000 == 0o120000:
+                raise UsageError(f"{zip_path}: member {name!r} is a symbolic link; refusing the whole archive")
+        for info in zf.infolist():
+            if info.is_dir():
+                continue
+            target = dest / info.filename
+            target.parent.mkdir(parents=True, exist_ok=True)
+            with zf.open(info) as src, open(target, "wb") as dst:
+                shutil.copyfileobj(src, dst)
+            out.append(target)
+    return out
+
+
+def to_gray(img: np.ndarray) -> np.ndarray:
+    """8-bit grayscale from an OpenCV-read frame (BGR, BGRA, 16-bit)."""
+    if img.dtype == np.uint16:
+        img = (img.astype(np.float32) / 257.0).round().astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise UsageError(f"unsupported pixel type {img.dtype}; expected 8- or 16-bit images")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    return np.ascontiguousarray(img)
