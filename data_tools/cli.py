@@ -15,6 +15,7 @@ COMMANDS = [
     "data_tools.simulate",
     "data_tools.import_images",
     "data_tools.import_mcap",
+    "data_tools.import_video",
 ]
 
 

@@ -73,7 +73,7 @@ def _largest_run(active: np.ndarray, max_gap: int) -> tuple[int, int]:
     return max(runs, key=lambda r: r[1] - r[0])
 
 
-def detect_region(frames: list[np.ndarray], black_level: int = 3, max_gap_fraction: float = 0.05) -> CropBox:
+def detect_region(frames: list[np.ndarray], black_level: int = 3, max_gap_fraction: float = 0.02) -> CropBox:
     """Bounding box of the ultrasound region, from one or more grayscale frames of one source.
 
     Conservative on purpose: only black padding (rows/columns with no pixel above
@@ -94,16 +94,18 @@ def detect_region(frames: list[np.ndarray], black_level: int = 3, max_gap_fracti
     return CropBox(int(x0), int(y0), int(x1), int(y1))
 
 
-def static_marker_mask(frames: list[np.ndarray], min_frames: int = 5) -> np.ndarray | None:
-    """Pixels that are bright and identical in every frame: overlays (markers, text), not tissue.
+def static_marker_mask(frames: list[np.ndarray], min_frames: int = 5, bright_level: int = 150,
+                       max_range: int = 8) -> np.ndarray | None:
+    """Pixels that are bright and (nearly) identical in every frame: overlays (markers, text), not tissue.
 
-    Needs ``min_frames`` frames (speckle never stays exactly constant over them); None otherwise.
+    Needs ``min_frames`` frames (speckle never stays constant over them); None otherwise.
+    ``max_range`` tolerates video compression noise on the overlay.
     """
     if len(frames) < min_frames:
         return None
     stack = np.stack(frames[: max(min_frames, min(len(frames), 20))]).astype(np.int16)
-    constant = (stack.max(0) - stack.min(0)) == 0
-    bright = stack[0] > 60
+    constant = (stack.max(0) - stack.min(0)) <= max_range
+    bright = stack.min(0) >= bright_level
     marker = (constant & bright).astype(np.uint8)
     if not marker.any():
         return None
