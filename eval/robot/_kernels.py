@@ -174,3 +174,61 @@ def impedance_kernel(J, M, bias, x, R, v, w, x_d, R_d, v_d, w_d, K, zeta, fd, fo
         tau += t0 - J.T @ (Lam @ (MinvJt.T @ t0))
     tau += bias
     return tau, e
+
+
+@njit(cache=True)
+def so3_exp_nb(w):
+    th = math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    R = np.eye(3)
+    if th < 1e-12:
+        return R
+    k0, k1, k2 = w[0] / th, w[1] / th, w[2] / th
+    K = np.array([[0.0, -k2, k1], [k2, 0.0, -k0], [-k1, k0, 0.0]])
+    return R + math.sin(th) * K + (1.0 - math.cos(th)) * (K @ K)
+
+
+@njit(cache=True)
+def interpolate_kernel(x0, x1, R0, rv, s):
+    """Point s in [0, 1] of the segment (x0, R0) -> (x1, R0 exp(rv))."""
+    return x0 + s * (x1 - x0), R0 @ so3_exp_nb(s * rv)
+
+
+@njit(cache=True)
+def clip_rate_kernel(tau, tau_prev, tau_max, lim, has_prev):
+    out = np.empty_like(tau)
+    for i in range(tau.shape[0]):
+        t = min(max(tau[i], -tau_max[i]), tau_max[i])
+        if has_prev:
+            t = min(max(t, tau_prev[i] - lim), tau_prev[i] + lim)
+        out[i] = t
+    return out
+
+
+@njit(cache=True)
+def monitor_kernel(q, qd, qlim, v, vmax, sp_x, x, zd, follow, dev_max, fmag, flim):
+    """Safety monitors in priority order. Returns (code, index, value):
+    0 ok, 1 force, 2 joint limit, 3 Cartesian speed, 4 non-finite state, 5 path deviation."""
+    if fmag > flim:
+        return 1, 0, fmag
+    worst = -1
+    over = 0.0
+    for i in range(q.shape[0]):
+        if not (math.isfinite(q[i]) and math.isfinite(qd[i])):
+            return 4, i, 0.0
+        o = abs(q[i]) - qlim[i]
+        if o > 0.0 and (worst < 0 or o > over):
+            worst = i
+            over = o
+    if worst >= 0:
+        return 2, worst, q[worst]
+    sp = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if sp > vmax:
+        return 3, 0, sp
+    d = sp_x - x
+    if follow:
+        s = d[0] * zd[0] + d[1] * zd[1] + d[2] * zd[2]
+        d = d - s * zd
+    dn = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    if dn > dev_max:
+        return 5, 0, dn
+    return 0, 0, 0.0

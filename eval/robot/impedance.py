@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kernels import impedance_kernel
+from ._kernels import clip_rate_kernel, impedance_kernel
 from .iiwa14 import TORQUE_LIMITS_NM
 
 
@@ -129,10 +129,9 @@ class ImpedanceController:
         self.w = self.jacr @ qd
 
     def _rate_limit(self, tau: np.ndarray, dt: float) -> np.ndarray:
-        tau = np.clip(tau, -self.tau_max, self.tau_max)
-        if self.tau_prev is not None:
-            lim = self.p.torque_rate_limit_nm_per_s * dt
-            tau = np.clip(tau, self.tau_prev - lim, self.tau_prev + lim)
+        has_prev = self.tau_prev is not None
+        tau = clip_rate_kernel(tau, self.tau_prev if has_prev else tau, self.tau_max,
+                               self.p.torque_rate_limit_nm_per_s * dt, has_prev)
         self.tau_prev = tau
         return tau
 

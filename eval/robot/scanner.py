@@ -15,12 +15,14 @@ NaN or unreachable set-point, non-finite state.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from .contact import ContactParams, SurfaceContact
 from .iiwa14 import JOINT_LIMITS_DEG, ArmModelParams, load_model, perturbed_params
+from ._kernels import interpolate_kernel, monitor_kernel
 from .impedance import ImpedanceController, ImpedanceParams, so3_exp, so3_log
 
 
@@ -160,6 +162,7 @@ class ImpedanceScanner:
         self._steps_per_sp = int(round(p.physics_rate_hz / p.setpoint_rate_hz))
         self._qfrc = np.zeros(self.model.nv)
         self._ready = False
+        self._fd = float(p.desired_force_n)
         self.stopped = False
         self.stop_reason = ""
         self.time_s = 0.0
@@ -286,7 +289,7 @@ class ImpedanceScanner:
         self._ready = True
         self.time_s = 0.0
         # settle
-        fd = self.params.desired_force_n
+        fd = self._fd
         calm = 0.0
         t = 0.0
         while t < self.params.settle_s and not self.stopped:
@@ -335,6 +338,16 @@ class ImpedanceScanner:
             self._stop(f"set-point at {np.round(T[:3, 3], 1).tolist()} mm is out of the robot's reach")
             return
         self._cmd = (T_m[:3, 3].copy(), T_m[:3, :3].copy())
+
+    def set_desired_force(self, force_n: float) -> None:
+        """Change F_d (N, along the probe axis) from now on; the force limit still applies."""
+        if not np.isfinite(force_n):
+            raise ScannerError(f"desired force must be finite, got {force_n}")
+        self._fd = float(force_n)
+
+    @property
+    def desired_force_n(self) -> float:
+        return self._fd
 
     def step(self, dt_s: float) -> None:
         """Advance the plant by dt_s (rounded to whole 1 kHz steps, the remainder carried over)."""
@@ -428,17 +441,30 @@ class ImpedanceScanner:
         self._sp_v = (nx - self._sp_x) / T_sp
         self._sp_w = self._sp_R @ self._seg_rv / T_sp
 
+    def _reason(self, code: int, idx: int, val: float) -> str:
+        p = self.params
+        if code == 1:
+            return f"contact force {val:.1f} N above the {p.force_limit_n:.1f} N limit"
+        if code == 2:
+            return f"joint A{idx + 1} at {np.rad2deg(val):.1f} deg reached its limit ({JOINT_LIMITS_DEG[idx]:.0f} deg - {p.joint_limit_margin_deg:g} deg margin)"
+        if code == 3:
+            return f"Cartesian speed {val * 1e3:.0f} mm/s above {p.max_cartesian_speed_mm_s:.0f} mm/s"
+        if code == 4:
+            return "non-finite robot state"
+        return f"path deviation {val * 1e3:.0f} mm above {p.max_path_deviation_mm:.0f} mm"
+
     def _advance(self, n: int) -> None:
         mj = self._mj
         m, d = self.model, self.data
         ctl = self.controller
         cont = self.contact
         p = self.params
-        fd = p.desired_force_n
+        fd = self._fd
         dt = self._dt
         vmax = p.max_cartesian_speed_mm_s * 1e-3
         lim = self.q_lim - np.deg2rad(p.joint_limit_margin_deg)
         dev_max = p.max_path_deviation_mm * 1e-3
+        follow = p.force_mode == "follow"
         for _ in range(n):
             if self._step_count % self._steps_per_sp == 0 and not self.stopped:
                 self._new_segment()
@@ -446,32 +472,19 @@ class ImpedanceScanner:
             s = j / self._steps_per_sp
             x0, R0, x1, _ = self._seg
             if not self.stopped:
-                self._sp_x = x0 + s * (x1 - x0)
-                self._sp_R = R0 @ so3_exp(s * self._seg_rv)
+                self._sp_x, self._sp_R = interpolate_kernel(x0, x1, R0, self._seg_rv, s)
             q = d.qpos
             qd = d.qvel
             ctl.update_state(q, qd)
             f_c, t_c = cont.evaluate(ctl.x, ctl.R, ctl.v, ctl.w)
-            fmag = float(np.linalg.norm(f_c))
+            fmag = math.sqrt(f_c[0] * f_c[0] + f_c[1] * f_c[1] + f_c[2] * f_c[2])
             if fmag > self.max_force_n:
                 self.max_force_n = fmag
             if not self.stopped:
-                if fmag > p.force_limit_n:
-                    self._stop(f"contact force {fmag:.1f} N above the {p.force_limit_n:.1f} N limit")
-                elif np.any(np.abs(q) > lim):
-                    i = int(np.argmax(np.abs(q) - lim))
-                    self._stop(f"joint A{i + 1} at {np.rad2deg(q[i]):.1f} deg reached its limit")
-                elif np.linalg.norm(ctl.v) > vmax:
-                    self._stop(f"Cartesian speed {np.linalg.norm(ctl.v) * 1e3:.0f} mm/s above {p.max_cartesian_speed_mm_s:.0f} mm/s")
-                elif not np.all(np.isfinite(q)) or not np.all(np.isfinite(qd)):
-                    self._stop("non-finite robot state")
-                else:
-                    dev = self._sp_x - ctl.x
-                    if p.force_mode == "follow":
-                        zd = self._sp_R[:, 2]
-                        dev = dev - zd * np.dot(dev, zd)
-                    if np.linalg.norm(dev) > dev_max:
-                        self._stop(f"path deviation {np.linalg.norm(dev) * 1e3:.0f} mm above {p.max_path_deviation_mm:.0f} mm")
+                code, idx, val = monitor_kernel(q, qd, lim, ctl.v, vmax, self._sp_x, ctl.x, self._sp_R[:, 2].copy(),
+                                                follow, dev_max, fmag, p.force_limit_n)
+                if code:
+                    self._stop(self._reason(code, idx, val))
             if self.stopped:
                 tau = ctl.hold_torque(self._hold_q, q, qd, dt)
             else:
@@ -482,7 +495,9 @@ class ImpedanceScanner:
             mj.mj_step(m, d)
             self._step_count += 1
             self.time_s += dt
-            if not np.all(np.isfinite(d.qpos)):
-                self._stop("simulation diverged (non-finite joint positions)")
+            if not math.isfinite(d.qpos.sum() + d.qvel.sum()):
+                self._stop("simulation diverged (non-finite joint state)")
+                q_ok = self._hold_q if np.all(np.isfinite(self._hold_q)) else self.controller.q_null
                 mj.mj_resetData(m, d)
-                d.qpos[:] = self._hold_q if self._hold_q is not None and np.all(np.isfinite(self._hold_q)) else 0.0
+                d.qpos[:] = q_ok
+                self._hold_q = q_ok.copy()
