@@ -12,7 +12,7 @@ import sys
 
 from usseg.cli_util import run_cli
 
-COMMANDS: list[str] = []
+COMMANDS: list[str] = ["eval.closed_loop"]
 
 
 def build_parser() -> argparse.ArgumentParser:

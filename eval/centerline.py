@@ -1,0 +1,329 @@
+"""Vessel centreline and radius from the newest N_R boundary point clouds (Sec. IV-C).
+
+Pipeline per image: the segmented lumen boundary is mapped to the robot base
+frame (Eq. 2) and pushed into a :class:`RingBuffer`; the clouds are pushed
+apart along the line joining their centroids (Eq. 7, mu = 5) and the
+constrained problem of Eq. 6 is solved in the paper's "tick-tock" manner:
+direction with the radius fixed, then radius (and the soft-bound slack eps)
+with the direction fixed, each by SQP with analytic gradients.
+
+Solver: scipy's SLSQP (``scipy.optimize.minimize(method="SLSQP")``). The paper
+used NLopt's LD_SLSQP, the same algorithm (Kraft's SLSQP); scipy is already a
+dependency of the project while nlopt is not, so no extra wheel is needed.
+
+Direction parametrisation. Eq. 6 writes the axis as n_v = (n1, n2, 1), i.e.
+with one component pinned to 1, and stabilises the heading angle. Pinning a
+base-frame component fails for a horizontal vessel (n3 -> 0), so the axis is
+written in a frame whose third axis is the previous estimate n':
+n = e3 + a e1 + b e2. This is Eq. 6's (n1, n2, 1) in that frame; the
+orientation stabilisation term becomes lambda1/2 * angle(n, n')^2 with
+angle = atan(sqrt(a^2 + b^2)), which reduces to the paper's heading difference
+for rotations about the surface normal and has no singularity.
+
+Scaling. The data term is a mean squared distance in mm^2, the radius term is
+in mm^2 and the orientation term in rad^2, all with lambda = 1 as in the paper.
+The stabilisation terms pull towards the *previous solution*, so at a fixed
+point (steady state) they vanish and cannot bias the fit; they only add a lag
+of a few frames when the truth changes. ``measure_stabilisation_bias`` measures
+both on synthetic data (see tests and the report).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+
+from usseg.geometry import normalize
+
+
+@dataclass(frozen=True)
+class CenterlineParams:
+    """Parameters of the centreline/radius estimator (Eq. 6 and 7)."""
+
+    ring_size: int = 20  # N_R: newest point clouds kept (0.4 s at 50 fps)
+    mu: float = 5.0  # Eq. 7 spreading coefficient (paper: 5)
+    lambda1: float = 1.0  # orientation stabilisation weight (paper: 1)
+    lambda2: float = 1.0  # radius stabilisation weight (paper: 1)
+    r_low_mm: float = 1.0  # r_l: hard lower bound of the radius
+    r_high_mm: float = 16.8  # r_h: soft upper bound (paper: aortas reach 16.8 mm radius)
+    tick_tock_rounds: int = 2  # direction step + radius step pairs per image
+    max_iter: int = 40  # SLSQP iterations per step
+    points_per_cloud: int = 48  # boundary points kept per image (even subsample)
+    min_points: int = 8  # fewer boundary points than this: the cloud is ignored
+    min_spread_mm: float = 0.3  # centroid spread below this: "probe paused" (degenerate)
+    max_tilt_deg: float = 80.0  # bound on the per-image change of direction
+
+    def validate(self) -> "CenterlineParams":
+        if self.ring_size < 1:
+            raise ValueError(f"ring_size={self.ring_size}: must be >= 1")
+        if not (0.0 < self.r_low_mm < self.r_high_mm):
+            raise ValueError(f"radius bounds r_low_mm={self.r_low_mm}, r_high_mm={self.r_high_mm}: need 0 < r_l < r_h")
+        if self.mu < 0 or self.lambda1 < 0 or self.lambda2 < 0:
+            raise ValueError("mu, lambda1 and lambda2 must be >= 0")
+        return self
+
+
+class RingBuffer:
+    """The newest ``size`` point clouds (each (N, 3), base frame, mm)."""
+
+    def __init__(self, size: int):
+        self.size = int(size)
+        self._clouds: deque = deque(maxlen=self.size)
+
+    def push(self, cloud: np.ndarray) -> None:
+        c = np.asarray(cloud, dtype=float).reshape(-1, 3)
+        if not np.all(np.isfinite(c)):
+            raise ValueError("point cloud holds NaN or inf")
+        self._clouds.append(c)
+
+    def clear(self) -> None:
+        self._clouds.clear()
+
+    @property
+    def full(self) -> bool:
+        return len(self._clouds) == self.size
+
+    def __len__(self) -> int:
+        return len(self._clouds)
+
+    @property
+    def clouds(self) -> list[np.ndarray]:
+        return list(self._clouds)
+
+
+def subsample(points: np.ndarray, n: int) -> np.ndarray:
+    """Evenly spaced subset of an ordered contour (keeps the outline's shape)."""
+    p = np.asarray(points, dtype=float)
+    if len(p) <= n:
+        return p
+    idx = np.linspace(0, len(p), n, endpoint=False).astype(int)
+    return p[idx]
+
+
+def spread_clouds(clouds: list[np.ndarray], mu: float) -> np.ndarray:
+    """Eq. 7: P'_i = P_i + mu (C_j - C_1) for every P_i in cloud j; all stacked.
+
+    The centroids of cross-sections lie on the vessel axis however the image
+    plane moves, so this rigid shift along C_j - C_1 keeps every cloud on the
+    same cylinder while separating heavily overlapping ones.
+    """
+    if not clouds:
+        return np.zeros((0, 3))
+    c1 = clouds[0].mean(axis=0)
+    return np.concatenate([c + mu * (c.mean(axis=0) - c1) for c in clouds], axis=0)
+
+
+@dataclass
+class CenterlineFit:
+    """One solution of Eq. 6."""
+
+    direction: np.ndarray  # unit axis n_v / |n_v|, base frame
+    centroid_mm: np.ndarray  # C of the (unspread) newest cloud: a point on the axis
+    radius_mm: float  # r_v from the optimiser
+    radius_mean_mm: float  # Sec. IV-C: mean distance of the points to the axis
+    eps_mm: float  # slack of the soft upper bound
+    cost: float
+    degenerate: bool  # clouds (nearly) in one plane: direction kept from the last fit
+    n_points: int
+    n_clouds: int
+    n_evals: int = 0
+    spread_mm: float = 0.0
+
+
+def _basis(e3: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    e3 = normalize(e3)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(e3[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = normalize(np.cross(e3, helper))
+    e2 = np.cross(e3, e1)
+    return e1, e2, e3
+
+
+def _distances(W: np.ndarray, n: np.ndarray):
+    """|W x n| / |n| and the pieces for its gradient."""
+    s = W @ n
+    nn = float(n @ n)
+    d2 = np.einsum("ij,ij->i", W, W) - s * s / nn
+    d = np.sqrt(np.maximum(d2, 1e-12))
+    return d, s, nn
+
+
+def radius_objective(x, d, r_prev, lambda2):
+    """Eq. 6 with the direction fixed, as a function of (r, eps); value and gradient."""
+    r, eps = float(x[0]), float(x[1])
+    res = d - r
+    f = 0.5 * float(res @ res) / len(d) + 0.5 * eps * eps + 0.5 * lambda2 * (r - r_prev) ** 2
+    return f, np.array([-float(res.mean()) + lambda2 * (r - r_prev), eps])
+
+
+class CenterlineEstimator:
+    """Ring buffer + Eq. 6 solver, carrying the previous solution (n', r')."""
+
+    def __init__(self, params: CenterlineParams = CenterlineParams(), initial_direction=(0.0, 1.0, 0.0),
+                 initial_radius_mm: float | None = None):
+        self.params = params.validate()
+        self.buffer = RingBuffer(params.ring_size)
+        self.direction = normalize(initial_direction)
+        self.radius_mm = float(initial_radius_mm) if initial_radius_mm else None
+        self.last: CenterlineFit | None = None
+
+    def reset_direction(self, direction) -> None:
+        self.direction = normalize(direction)
+
+    def push(self, cloud_base_mm: np.ndarray) -> bool:
+        """Add one image's boundary points; False (ignored) when there are too few."""
+        c = np.asarray(cloud_base_mm, dtype=float).reshape(-1, 3)
+        if len(c) < self.params.min_points or not np.all(np.isfinite(c)):
+            return False
+        self.buffer.push(subsample(c, self.params.points_per_cloud))
+        return True
+
+    def update(self) -> CenterlineFit | None:
+        """Solve Eq. 6 on the current buffer, starting from and stabilised by the last fit."""
+        clouds = self.buffer.clouds
+        if not clouds:
+            return None
+        fit = fit_centerline(clouds, self.direction, self.radius_mm, self.params)
+        self.direction = fit.direction
+        self.radius_mm = fit.radius_mm
+        self.last = fit
+        return fit
+
+
+def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
+                   params: CenterlineParams = CenterlineParams()) -> CenterlineFit:
+    """Tick-tock SQP on Eq. 6 for the given clouds (oldest first)."""
+    p = params
+    P = spread_clouds(clouds, p.mu)
+    C = P.mean(axis=0)
+    W = P - C
+    cents = np.array([c.mean(axis=0) for c in clouds])
+    spread = float(np.linalg.norm(cents - cents[0], axis=1).max()) if len(cents) > 1 else 0.0
+    degenerate = spread < p.min_spread_mm
+    basis = _basis(n_prev)
+    n = basis[2].copy()
+    if r_prev is None:
+        d0, _, _ = _distances(W, n)
+        r_prev = float(np.clip(d0.mean(), p.r_low_mm * 1.001, p.r_high_mm))
+    r = float(r_prev)
+    eps = max(r - p.r_high_mm, 0.0) + 1e-9
+    evals = 0
+    tmax = np.tan(np.radians(p.max_tilt_deg))
+    cons = ({"type": "ineq", "fun": lambda x: x[1] + p.r_high_mm - x[0], "jac": lambda x: np.array([-1.0, 1.0])},)
+    for _ in range(max(1, p.tick_tock_rounds)):
+        if not degenerate:
+            # tick: direction, radius fixed. Re-base on the current n so (a, b) start at 0
+            # while the stabilisation term still measures the angle to n_prev.
+            res = minimize(
+                _direction_obj_rebased, np.zeros(2), args=(W, r, basis, n, p.lambda1), jac=True,
+                method="SLSQP", bounds=[(-tmax, tmax)] * 2, options={"maxiter": p.max_iter, "ftol": 1e-10},
+            )
+            evals += int(res.nfev)
+            e1, e2, _ = _basis(n)
+            n = normalize(n + res.x[0] * e1 + res.x[1] * e2)
+        # tock: radius and eps, direction fixed
+        d, _, _ = _distances(W, n)
+        res = minimize(
+            radius_objective, np.array([r, eps]), args=(d, r_prev, p.lambda2), jac=True, method="SLSQP",
+            bounds=[(p.r_low_mm * (1 + 1e-6), None), (1e-9, None)], constraints=cons,
+            options={"maxiter": p.max_iter, "ftol": 1e-12},
+        )
+        evals += int(res.nfev)
+        r, eps = float(res.x[0]), float(res.x[1])
+    d, _, _ = _distances(W, n)
+    if n @ basis[2] < 0:
+        n = -n
+    cost = 0.5 * float(((d - r) ** 2).mean()) + 0.5 * eps**2
+    return CenterlineFit(
+        direction=n, centroid_mm=clouds[-1].mean(axis=0), radius_mm=r, radius_mean_mm=float(d.mean()),
+        eps_mm=eps, cost=cost, degenerate=bool(degenerate), n_points=len(P), n_clouds=len(clouds),
+        n_evals=evals, spread_mm=spread,
+    )
+
+
+def _direction_obj_rebased(x, W, r, basis_prev, n_cur, lambda1):
+    """Direction objective around the current estimate n_cur, stabilised towards basis_prev[2]."""
+    e1, e2, _ = _basis(n_cur)
+    n = n_cur + x[0] * e1 + x[1] * e2
+    # express n in the frame of the previous solution: n ~ e3' + a' e1' + b' e2'
+    p1, p2, p3 = basis_prev
+    c3 = float(n @ p3)
+    if c3 <= 1e-9:
+        c3 = 1e-9
+    a, b = float(n @ p1) / c3, float(n @ p2) / c3
+    # data part (scale-free in n) and stabilisation; gradient via the chain rule
+    d, s, nn = _distances(W, n)
+    res = d - r
+    N = len(W)
+    f = 0.5 * float(res @ res) / N
+    g = -res / d / N
+    grad_n = (g * s / nn) @ W - float(g @ (s * s)) / (nn * nn) * n
+    rho = np.hypot(a, b)
+    theta = np.arctan(rho)
+    f += 0.5 * lambda1 * theta * theta
+    k = lambda1 * theta / (1.0 + rho * rho) / rho if rho > 1e-12 else lambda1
+    # d(a)/dn = p1/c3 - a p3/c3 ; d(b)/dn = p2/c3 - b p3/c3
+    grad_n = grad_n + k * a * (p1 - a * p3) / c3 + k * b * (p2 - b * p3) / c3
+    return f, np.array([float(grad_n @ e1), float(grad_n @ e2)])
+
+
+# --------------------------------------------------------------------------- synthetic data + bias measurement
+
+def cylinder_slices(axis, radius_mm: float, centers_along_mm, plane_normal, plane_x, n_points: int = 64,
+                    origin=(0.0, 0.0, 0.0), noise_mm: float = 0.0, rng=None, ellipse_b_scale: float = 1.0):
+    """Boundary clouds where planes (normal ``plane_normal``) cut a cylinder.
+
+    Each plane passes through origin + s * axis for s in ``centers_along_mm``;
+    the cut is the ellipse of the cylinder in that plane. Used by tests and the
+    bias measurement (the paper's simulation study made its clouds this way).
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    a = normalize(axis)
+    nrm = normalize(plane_normal)
+    ux = normalize(np.asarray(plane_x, float) - np.dot(plane_x, nrm) * nrm)
+    uz = np.cross(nrm, ux)
+    out = []
+    phi = np.linspace(0, 2 * np.pi, n_points, endpoint=False)
+    for s in centers_along_mm:
+        c = np.asarray(origin, float) + s * a
+        # points c + u*ux + w*uz with distance to the axis == radius: solve per angle
+        dirs = np.cos(phi)[:, None] * ux + np.sin(phi)[:, None] * uz
+        # |dirs*t x a| = radius -> t = radius / |dirs x a|
+        t = radius_mm / np.maximum(np.linalg.norm(np.cross(dirs, a), axis=1), 1e-9)
+        pts = c + t[:, None] * dirs
+        if noise_mm > 0:
+            pts = pts + rng.normal(0.0, noise_mm, pts.shape)
+        out.append(pts)
+    return out
+
+
+def measure_stabilisation_bias(noise_mm: float = 0.2, radius_mm: float = 7.5, tilt_deg: float = 10.0,
+                               n_frames: int = 200, speed_mm_per_frame: float = 0.2, seed: int = 0,
+                               params: CenterlineParams = CenterlineParams()) -> dict:
+    """Steady-state angle and radius error of the streaming estimator with lambda = (1, 1)
+    against lambda = (0, 0) on the same noisy tilted-cylinder stream."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(seed)
+    axis = normalize([np.sin(np.radians(tilt_deg)), np.cos(np.radians(tilt_deg)), 0.0])
+    clouds = []
+    for k in range(n_frames):
+        clouds += cylinder_slices(axis, radius_mm, [k * speed_mm_per_frame], plane_normal=[0, 1, 0],
+                                  plane_x=[1, 0, 0], noise_mm=noise_mm, rng=rng)
+    out = {}
+    for name, lam in (("stabilised", (params.lambda1, params.lambda2)), ("unstabilised", (0.0, 0.0))):
+        est = CenterlineEstimator(replace(params, lambda1=lam[0], lambda2=lam[1]), initial_direction=axis)
+        ang, rad = [], []
+        for k, c in enumerate(clouds):
+            est.push(c)
+            f = est.update()
+            if k >= n_frames // 2:
+                ang.append(np.degrees(np.arccos(min(1.0, abs(float(f.direction @ axis))))))
+                rad.append(f.radius_mm - radius_mm)
+        out[name] = {"angle_deg_mean": float(np.mean(ang)), "angle_deg_sd": float(np.std(ang)),
+                     "radius_err_mm_mean": float(np.mean(rad)), "radius_err_mm_sd": float(np.std(rad))}
+    out["bias_angle_deg"] = out["stabilised"]["angle_deg_mean"] - out["unstabilised"]["angle_deg_mean"]
+    out["bias_radius_mm"] = out["stabilised"]["radius_err_mm_mean"] - out["unstabilised"]["radius_err_mm_mean"]
+    return out
