@@ -150,10 +150,12 @@ class ImpedanceController:
     def hold_torque(self, q_hold: np.ndarray, q: np.ndarray, qd: np.ndarray, dt: float) -> np.ndarray:
         """Stiff joint-space hold (the safety stop: motion frozen where it stopped)."""
         Mdiag = np.diag(self.M)
-        kq = (2 * np.pi * 8.0) ** 2 * Mdiag
+        kq = (2 * np.pi * 15.0) ** 2 * Mdiag
         dq = 2.0 * 1.0 * np.sqrt(kq * Mdiag)
         tau = kq * (q_hold - q) - dq * qd + self.d.qfrc_bias
-        return self._rate_limit(tau, dt)
+        tau = np.clip(tau, -self.tau_max, self.tau_max)  # brakes-like: no rate limit
+        self.tau_prev = tau
+        return tau
 
 
 def full_inertia(m, d, out: np.ndarray) -> None:
