@@ -16,6 +16,7 @@ COMMANDS = [
     "data_tools.import_images",
     "data_tools.import_mcap",
     "data_tools.import_video",
+    "data_tools.annotations",
 ]
 
 
