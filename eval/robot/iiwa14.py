@@ -62,6 +62,7 @@ class ArmModelParams:
     probe_com_mm: float = 70.0  # payload COM along flange z
     timestep_s: float = 0.001
     joint_friction: bool = True  # viscous + Coulomb friction of the plant
+    joint_friction_scale: float = 1.0  # < 1: what the joint-torque loop leaves of the identified friction
     armature_kg_m2: float = 0.05  # rotor inertia (unknown for the iiwa; assumed)
     mass_scale: tuple = (1.0,) * 7  # per-link mass factors (controller model error)
     com_shift_m: tuple = ((0.0, 0.0, 0.0),) * 7  # per-link COM offsets
@@ -113,7 +114,8 @@ def build_mjcf(p: ArmModelParams = ArmModelParams()) -> str:
         lim = np.deg2rad(JOINT_LIMITS_DEG[i])
         fric = ""
         if p.joint_friction:
-            fric = f' damping="{JOINT_VISCOUS[i]}" frictionloss="{JOINT_COULOMB[i]}"'
+            fs = p.joint_friction_scale
+            fric = f' damping="{JOINT_VISCOUS[i] * fs:.10g}" frictionloss="{JOINT_COULOMB[i] * fs:.10g}"'
         lines += [
             f'{indent}<body name="link{i + 1}" pos="{_f(xyz)}" quat="{_f(quat)}">',
             f'{indent}  <inertial mass="{m:.10g}" pos="{_f(com)}" diaginertia="{_f(inertia)}"/>',

@@ -68,7 +68,8 @@ class ScannerParams:
     max_path_deviation_mm: float = 80.0  # stop monitor: set-point too far from the probe
     joint_limit_margin_deg: float = 1.0  # stop monitor
     settle_s: float = 3.0  # longest settling in reset()
-    joint_friction: bool = True  # plant viscous + Coulomb joint friction
+    joint_friction: bool = True  # plant viscous + Coulomb joint friction (Stuerz et al. 2017), unknown to the controller
+    joint_friction_scale: float = 1.0  # scale of that friction (the iiwa's torque loop suppresses part of it)
     contact_points: tuple = (7, 3)  # face grid along x (array) and y (elevation)
     stiffening_mm: float = 0.0  # tissue stiffening length (0 = linear spring)
 
@@ -130,6 +131,7 @@ class ImpedanceScanner:
         arm = ArmModelParams(
             probe_offset_mm=p.probe_offset_mm, probe_mass_kg=p.probe_mass_kg,
             timestep_s=1.0 / p.physics_rate_hz, joint_friction=p.joint_friction,
+            joint_friction_scale=p.joint_friction_scale,
         )
         self.model = load_model(arm)
         self.data = mujoco.MjData(self.model)
