@@ -17,6 +17,7 @@ COMMANDS = [
     "data_tools.import_mcap",
     "data_tools.import_video",
     "data_tools.annotations",
+    "data_tools.qa",
 ]
 
 

@@ -1,0 +1,327 @@
+"""``usseg-data qa DIR --out REPORT_DIR``: find the frames whose masks need a second look.
+
+Flags, per frame (thresholds in ``QAThresholds``):
+
+- ``empty``: no lumen pixel (or the frame is not labelled yet);
+- ``multiple_blobs``: more than one connected lumen region (of at least ``min_blob_px``);
+- ``area_jump``: lumen area differs from every neighbouring frame of the same sweep by
+  more than ``area_jump_ratio`` (a single frame out of line, not a steady change);
+- ``centroid_jump``: lumen centre moves more than ``centroid_jump_fraction`` of the image
+  width from every neighbour;
+- ``touches_border``: lumen touches the image edge (vessel cut off, or a mask painted into the padding);
+- ``non_binary``: the mask file holds other values than 0/255 (or 0/1);
+- ``size_mismatch``: mask and image differ in size.
+
+The report folder holds ``index.html`` (opens from disk, no server, no network:
+every image is a relative PNG link), contact sheets per recording
+(``sheets/*.png``, flagged frames framed in red), one overlay per flagged frame
+(``frames/*.png``) and ``qa.json`` with every number.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from usseg.atomic import atomic_write_png, atomic_write_text
+from usseg.cli_util import UsageError
+from usseg.dataset import open_dataset, read_gray
+
+
+@dataclass(frozen=True)
+class QAThresholds:
+    area_jump_ratio: float = 1.5
+    centroid_jump_fraction: float = 0.08
+    min_blob_px: int = 5
+
+
+FLAG_TEXT = {
+    "empty": "empty mask",
+    "multiple_blobs": "more than one blob",
+    "area_jump": "area jump vs neighbours",
+    "centroid_jump": "centroid jump vs neighbours",
+    "touches_border": "mask touches the border",
+    "non_binary": "non-binary mask",
+    "size_mismatch": "mask size differs from image",
+    "unreadable": "unreadable file",
+}
+
+
+def _order_key(row: dict, name: str):
+    return (row.get("frame_index") if row.get("frame_index") is not None else math.inf,
+            row.get("t_s") if row.get("t_s") is not None else math.inf, name)
+
+
+def frame_stats(image: np.ndarray | None, raw_mask: np.ndarray | None, th: QAThresholds) -> dict:
+    s: dict = {"flags": []}
+    if raw_mask is None or image is None:
+        s["flags"].append("unreadable")
+        return s
+    if raw_mask.ndim == 3:
+        raw_mask = raw_mask[..., 0]
+    vals = np.unique(raw_mask)
+    if not (np.isin(vals, (0, 255)).all() or np.isin(vals, (0, 1)).all()):
+        s["flags"].append("non_binary")
+        s["mask_values"] = int(len(vals))
+    m = (raw_mask > (127 if vals.max() > 1 else 0)).astype(np.uint8)
+    if m.shape != image.shape:
+        s["flags"].append("size_mismatch")
+    h, w = m.shape
+    s["area_px"] = int(m.sum())
+    if s["area_px"] == 0:
+        s["flags"].append("empty")
+        s["blobs"] = 0
+        return s
+    n, _lab, st, cen = cv2.connectedComponentsWithStats(m, connectivity=8)
+    big = [i for i in range(1, n) if st[i, cv2.CC_STAT_AREA] >= th.min_blob_px]
+    s["blobs"] = len(big)
+    if len(big) > 1:
+        s["flags"].append("multiple_blobs")
+    main = max(range(1, n), key=lambda i: st[i, cv2.CC_STAT_AREA])
+    # jumps compare the main blob, so a stray second blob is reported once, not as a jump too
+    s["main_area_px"] = int(st[main, cv2.CC_STAT_AREA])
+    s["centroid_uv"] = [round(float(cen[main][0]), 2), round(float(cen[main][1]), 2)]
+    if m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any():
+        s["flags"].append("touches_border")
+    s["mean_intensity_lumen"] = round(float(image[m > 0].mean()), 2) if m.shape == image.shape else None
+    return s
+
+
+def _jump_flags(seq: list[dict], width: int, th: QAThresholds) -> None:
+    """Flag frames that disagree with *all* their neighbours in one sweep."""
+    for i, s in enumerate(seq):
+        if not s.get("area_px"):
+            continue
+        nbrs = [seq[j] for j in (i - 1, i + 1) if 0 <= j < len(seq) and seq[j].get("area_px")]
+        if not nbrs:
+            continue
+        ratios = [max(s["main_area_px"], n["main_area_px"]) / max(1, min(s["main_area_px"], n["main_area_px"]))
+                  for n in nbrs]
+        if min(ratios) > th.area_jump_ratio:
+            s["flags"].append("area_jump")
+        s["area_ratio_vs_neighbours"] = round(min(ratios), 3)
+        d = [math.dist(s["centroid_uv"], n["centroid_uv"]) for n in nbrs]
+        if min(d) > th.centroid_jump_fraction * width:
+            s["flags"].append("centroid_jump")
+        s["centroid_jump_px"] = round(min(d), 2)
+
+
+def _overlay(image: np.ndarray, mask01: np.ndarray | None, size: int = 192) -> np.ndarray:
+    bgr = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if mask01 is not None and mask01.shape == image.shape and mask01.any():
+        contours, _ = cv2.findContours(mask01.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(bgr, contours, -1, (0, 255, 0), max(1, image.shape[1] // 200))
+    scale = size / max(image.shape)
+    return cv2.resize(bgr, (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale))),
+                      interpolation=cv2.INTER_AREA)
+
+
+def _sheet(tiles: list[tuple[str, np.ndarray, list[str]]], cols: int = 8, tile: int = 160) -> np.ndarray:
+    rows = math.ceil(len(tiles) / cols)
+    sheet = np.full((rows * (tile + 30), cols * tile, 3), 32, np.uint8)
+    for k, (name, ov, flags) in enumerate(tiles):
+        r, c = divmod(k, cols)
+        y, x = r * (tile + 30), c * tile
+        t = cv2.resize(ov, (tile - 4, tile - 4), interpolation=cv2.INTER_AREA)
+        colour = (0, 0, 255) if flags else (64, 64, 64)
+        sheet[y : y + tile, x : x + tile] = colour
+        sheet[y + 2 : y + tile - 2, x + 2 : x + tile - 2] = t
+        colour_txt = (80, 80, 255) if flags else (220, 220, 220)
+        cv2.putText(sheet, name[-19:], (x + 2, y + tile + 12), cv2.FONT_HERSHEY_PLAIN, 0.8, colour_txt, 1, cv2.LINE_AA)
+        if flags:
+            cv2.putText(sheet, ",".join(f.replace("_", " ")[:10] for f in flags)[:26], (x + 2, y + tile + 25),
+                        cv2.FONT_HERSHEY_PLAIN, 0.8, colour_txt, 1, cv2.LINE_AA)
+    return sheet
+
+
+def run_qa(root: Path, out: Path, th: QAThresholds = QAThresholds(), sheet_frames: int = 64) -> dict:
+    idx = open_dataset(root)
+    if not idx.names:
+        raise UsageError(f"{root}: dataset has no frames")
+    groups: dict[str, list[str]] = {}
+    for n in idx.names:
+        row = idx.rows.get(n, {})
+        g = str(row.get("sweep_id") or idx.group_of(n))
+        groups.setdefault(g, []).append(n)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "frames").mkdir(exist_ok=True)
+    (out / "sheets").mkdir(exist_ok=True)
+    stats: dict[str, dict] = {}
+    width = None
+    bar = tqdm(total=len(idx.names), desc="qa", unit="frame", disable=None)
+    readable: set[str] = set()
+
+    def load(n):
+        img = read_gray(idx.image_files[n])
+        raw = cv2.imread(str(idx.mask_files[n]), cv2.IMREAD_UNCHANGED)
+        return img, None if raw is None else (raw if raw.ndim == 2 else raw[..., 0]) > 0
+
+    for g, names in groups.items():
+        names.sort(key=lambda n: _order_key(idx.rows.get(n, {}), n))
+        seq = []
+        for n in names:
+            bar.update(1)
+            try:
+                img = read_gray(idx.image_files[n])
+            except Exception:  # noqa: BLE001 - unreadable is a flag, not a crash
+                img = None
+            raw = cv2.imread(str(idx.mask_files[n]), cv2.IMREAD_UNCHANGED)
+            s = frame_stats(img, raw, th)
+            row = idx.rows.get(n, {})
+            if row.get("labelled") is False:
+                s["unlabelled"] = True
+            s.update(name=n, group=g, recording=str(row.get("recording") or idx.group_of(n)))
+            sp = idx.spacing_of(n)
+            if sp and s.get("area_px") is not None:
+                s["area_mm2"] = round(s["area_px"] * sp[0] * sp[1], 3)
+            stats[n] = s
+            seq.append(s)
+            if img is not None:
+                width = img.shape[1]
+                readable.add(n)
+        _jump_flags(seq, width or 256, th)
+    bar.close()
+
+    flagged = [n for n in idx.names if stats[n]["flags"]]
+    for n in flagged:
+        if n in readable:
+            atomic_write_png(out / "frames" / f"{n}.png", _overlay(*load(n), size=256))
+    sheets: dict[str, list[str]] = {}
+    for g, names in groups.items():
+        for k in range(0, len(names), sheet_frames):
+            part = names[k : k + sheet_frames]
+            tiles = [(n, _overlay(*load(n)), stats[n]["flags"]) for n in part if n in readable]
+            if not tiles:
+                continue
+            fname = f"{_safe(g)}_{k // sheet_frames:02d}.png"
+            atomic_write_png(out / "sheets" / fname, _sheet(tiles))
+            sheets.setdefault(g, []).append(fname)
+
+    per_rec: dict[str, dict] = {}
+    for n in idx.names:
+        s = stats[n]
+        r = per_rec.setdefault(s["recording"], {"frames": 0, "flagged": 0, "empty": 0, "areas": [], "areas_mm2": [],
+                                                "by_flag": {}})
+        r["frames"] += 1
+        r["flagged"] += bool(s["flags"])
+        r["empty"] += "empty" in s["flags"]
+        for f in s["flags"]:
+            r["by_flag"][f] = r["by_flag"].get(f, 0) + 1
+        if s.get("area_px"):
+            r["areas"].append(s["area_px"])
+            if "area_mm2" in s:
+                r["areas_mm2"].append(s["area_mm2"])
+    for r in per_rec.values():
+        a = np.array(r.pop("areas"), float)
+        amm = np.array(r.pop("areas_mm2"), float)
+        r["area_px_mean"] = round(float(a.mean()), 1) if a.size else None
+        r["area_px_std"] = round(float(a.std()), 1) if a.size else None
+        r["area_px_min"] = int(a.min()) if a.size else None
+        r["area_px_max"] = int(a.max()) if a.size else None
+        r["area_mm2_mean"] = round(float(amm.mean()), 2) if amm.size else None
+    by_flag: dict[str, int] = {}
+    for n in flagged:
+        for f in stats[n]["flags"]:
+            by_flag[f] = by_flag.get(f, 0) + 1
+    report = {"dataset": str(Path(root).resolve()), "thresholds": asdict(th), "frames": len(idx.names),
+              "flagged": len(flagged), "by_flag": by_flag, "recordings": per_rec,
+              "flagged_frames": flagged, "sheets": sheets, "per_frame": stats}
+    atomic_write_text(out / "qa.json", json.dumps(report, indent=1) + "\n")
+    atomic_write_text(out / "index.html", _html(report, readable))
+    return report
+
+
+def _safe(s: str) -> str:
+    import re
+
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", s) or "group"
+
+
+def _html(rep: dict, readable: set[str]) -> str:
+    e = html.escape
+    rows_rec = "".join(
+        f"<tr><td>{e(k)}</td><td>{v['frames']}</td><td>{v['flagged']}</td><td>{v['empty']}</td>"
+        f"<td>{v['area_px_mean']}</td><td>{v['area_px_std']}</td><td>{v['area_px_min']}</td><td>{v['area_px_max']}</td>"
+        f"<td>{'' if v['area_mm2_mean'] is None else v['area_mm2_mean']}</td>"
+        f"<td>{e(', '.join(f'{FLAG_TEXT[f]}: {c}' for f, c in sorted(v['by_flag'].items())))}</td></tr>"
+        for k, v in rep["recordings"].items())
+    cards = []
+    for n in rep["flagged_frames"]:
+        s = rep["per_frame"][n]
+        detail = []
+        if "area_ratio_vs_neighbours" in s:
+            detail.append(f"area ratio {s['area_ratio_vs_neighbours']}")
+        if "centroid_jump_px" in s:
+            detail.append(f"centre jump {s['centroid_jump_px']} px")
+        if "blobs" in s:
+            detail.append(f"{s['blobs']} blob(s), {s.get('area_px', 0)} px")
+        img = (f'<img class="frame" src="frames/{e(n)}.png" alt="{e(n)}">' if n in readable
+               else '<div class="missing">image unreadable</div>')
+        cards.append(
+            f'<div class="card" data-name="{e(n)}" data-flags="{e(" ".join(s["flags"]))}">{img}'
+            f'<div class="name">{e(n)}</div><div class="why">{e("; ".join(FLAG_TEXT[f] for f in s["flags"]))}</div>'
+            f'<div class="detail">{e(", ".join(detail))}</div></div>')
+    sheets = "".join(f'<h3>{e(g)}</h3>' + "".join(f'<img class="sheet" src="sheets/{e(f)}" alt="{e(f)}">' for f in fs)
+                     for g, fs in rep["sheets"].items())
+    summary = ", ".join(f"{FLAG_TEXT[f]}: {c}" for f, c in sorted(rep["by_flag"].items())) or "none"
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>usseg QA: {e(rep['dataset'])}</title>
+<style>
+body {{ font-family: sans-serif; background: #fafafa; margin: 1.5em; }}
+table {{ border-collapse: collapse; }} td, th {{ border: 1px solid #ccc; padding: 3px 8px; text-align: right; }}
+td:first-child, td:last-child {{ text-align: left; }}
+.cards {{ display: flex; flex-wrap: wrap; gap: 10px; }}
+.card {{ border: 2px solid #c33; padding: 4px; width: 260px; background: white; font-size: 12px; }}
+.card img {{ width: 256px; }} .why {{ color: #c33; font-weight: bold; }} .name {{ word-break: break-all; }}
+img.sheet {{ max-width: 100%; display: block; margin-bottom: 8px; }}
+</style></head><body>
+<h1>QA report</h1>
+<p>Dataset <code>{e(rep['dataset'])}</code>: <b id="n-frames">{rep['frames']}</b> frames,
+<b id="n-flagged">{rep['flagged']}</b> flagged ({e(summary)}).</p>
+<p>Thresholds: {e(json.dumps(rep['thresholds']))}</p>
+<h2>Per recording</h2>
+<table id="recordings"><tr><th>recording</th><th>frames</th><th>flagged</th><th>empty</th><th>area mean px</th>
+<th>area std</th><th>min</th><th>max</th><th>area mean mm²</th><th>flags</th></tr>{rows_rec}</table>
+<h2>Flagged frames</h2>
+<div class="cards" id="flagged">{''.join(cards) or '<p>No frame flagged.</p>'}</div>
+<h2>Contact sheets</h2>{sheets}
+<p id="render-check">images not checked</p>
+<script>
+window.addEventListener('load', function () {{
+  var imgs = Array.prototype.slice.call(document.images);
+  var ok = imgs.filter(function (i) {{ return i.complete && i.naturalWidth > 0; }}).length;
+  var el = document.getElementById('render-check');
+  el.textContent = 'images rendered: ' + ok + ' of ' + imgs.length;
+  el.setAttribute('data-ok', ok); el.setAttribute('data-total', imgs.length);
+}});
+</script>
+</body></html>
+"""
+
+
+def run(args) -> int:
+    th = QAThresholds(args.area_jump_ratio, args.centroid_jump_fraction, args.min_blob_px)
+    rep = run_qa(Path(args.dir), Path(args.out), th)
+    print(f"{args.out}/index.html: {rep['flagged']} of {rep['frames']} frames flagged")
+    for f, c in sorted(rep["by_flag"].items()):
+        print(f"  {FLAG_TEXT[f]}: {c}")
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("qa", help="QA report (HTML + contact sheets) flagging suspicious masks",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("dir", help="dataset folder")
+    p.add_argument("--out", required=True, help="report folder")
+    d = QAThresholds()
+    p.add_argument("--area-jump-ratio", type=float, default=d.area_jump_ratio)
+    p.add_argument("--centroid-jump-fraction", type=float, default=d.centroid_jump_fraction)
+    p.add_argument("--min-blob-px", type=int, default=d.min_blob_px)
+    p.set_defaults(func=run)
