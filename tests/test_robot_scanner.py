@@ -161,3 +161,17 @@ def test_setpoints_are_rate_limited_and_interpolated_on_the_100hz_grid():
     sc.step(0.1)
     assert sc.setpoint_mm()[1, 3] == pytest.approx(11.0, abs=1e-9)
     assert sc.T_base_flange_mm() @ sc.T_flange_probe_mm == pytest.approx(sc.probe_pose_mm())
+
+
+def test_raw_eq4_setpoint_mode_settles_at_the_series_spring_force():
+    """Z set-point 10 mm inside the gel: K_z (d - delta) + F_d = k_t delta (anchors §5.5, test 4)."""
+    prm = ScannerParams(force_mode="setpoint", model_error=0.0, joint_friction=False, friction=0.0,
+                        desired_force_n=5.0, contact_stiffness_n_per_mm=2.0)
+    sc = ImpedanceScanner(prm, Phantom.paper())
+    sc.reset(pose())
+    sc.command(pose(z=SURFACE_Z_MM - 10.0))
+    sc.step(3.0)
+    kz, kt, d = 300.0, 2000.0, 0.010
+    delta = (kz * d + 5.0) / (kz + kt)
+    assert sc.contact_force_n() == pytest.approx(kt * delta, rel=0.01)
+    assert sc.indentation_mm() == pytest.approx(delta * 1e3, rel=0.01)
