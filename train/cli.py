@@ -1,8 +1,98 @@
-"""``usseg-train``: not yet available (see the training issue)."""
+"""``usseg-train``: train the GroupNorm U-Net on one or more usseg dataset folders.
 
-import sys
+    usseg-train --data DIR [--data DIR2 ...] --out RUN [--preset realtime|paper] [--max-steps N]
+                [--epochs N] [--max-minutes M] [--init CKPT] [--resume] [--seed S]
+
+Writes RUN/best.pt, RUN/last.pt, RUN/config.json, RUN/split.json, RUN/log.csv,
+RUN/tb/ (TensorBoard), RUN/loss.png (Fig. 7) and RUN/augment_preview.png.
+Multi-GPU / multi-node: ``torchrun --nproc_per_node N -m train.cli ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from usseg.cli_util import UsageError, run_cli
+from usseg.model import PRESETS
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="usseg-train", description=__doc__.splitlines()[0])
+    g = p.add_argument_group("data")
+    g.add_argument("--data", action="append", required=True, metavar="DIR", help="dataset folder (images/, masks/); repeatable")
+    g.add_argument("--out", required=True, type=Path, metavar="RUN", help="run folder for checkpoints, logs and plots")
+    g.add_argument("--split", default="group", choices=["group", "frame", "dataset"],
+                   help="90/10 split by recording/sweep (default), by frame (the paper), or the manifest's split column")
+    g.add_argument("--val-fraction", type=float, default=0.1, help="validation share (default 0.1)")
+    g.add_argument("--holdout", default="", metavar="REC[,REC]", help="recordings to leave out entirely (leave-one-out tests)")
+    g.add_argument("--input-size", default="256x256", metavar="HxW", help="network input size (default 256x256)")
+    g.add_argument("--no-augment", action="store_true", help="train without augmentation")
+    g.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0: 2-core machines)")
+    m = p.add_argument_group("model")
+    m.add_argument("--preset", default=None, help=f"network preset: {', '.join(sorted(PRESETS))} "
+                   "(default realtime; with --init: the checkpoint's)")
+    m.add_argument("--base-channels", type=int, default=None, help="override the preset's base width")
+    m.add_argument("--init", type=Path, default=None, metavar="CKPT", help="start from this checkpoint's weights (fine-tuning)")
+    o = p.add_argument_group("optimisation")
+    o.add_argument("--batch-size", type=int, default=10, help="batch per process (default 10, as the paper)")
+    o.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    o.add_argument("--loss", default="dice", choices=["dice", "dice_bce"], help="Eq. 1 soft dice (default) or dice + BCE")
+    o.add_argument("--plateau-window", type=int, default=25,
+                   help="iterations per step of the lr rule (/10 when the loss changes < 1e-4 for 10 steps); default 25")
+    o.add_argument("--epochs", type=int, default=0, help="stop after N epochs (0: no limit)")
+    o.add_argument("--max-steps", type=int, default=0, help="stop after N steps (0: no limit)")
+    o.add_argument("--max-minutes", type=float, default=0.0, help="stop after M minutes of training (0: no limit)")
+    o.add_argument("--val-every", type=int, default=0, help="validate + checkpoint every N steps (0: every epoch)")
+    o.add_argument("--seed", type=int, default=0)
+    o.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    o.add_argument("--no-amp", action="store_true", help="disable mixed precision on CUDA")
+    o.add_argument("--resume", action="store_true", help="continue RUN from its last.pt (same options)")
+    o.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def parse_hw(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"--input-size {text!r}: expected HxW, e.g. 256x256") from None
+    return h, w
+
+
+def config_from_args(args):
+    from .trainer import TrainConfig
+
+    if args.epochs == 0 and args.max_steps == 0 and args.max_minutes == 0:
+        raise UsageError("give a run length: --epochs N, --max-steps N or --max-minutes M")
+    preset = args.preset or ("from-init" if args.init else "realtime")
+    if preset != "from-init" and preset not in PRESETS:
+        raise UsageError(f"unknown preset {preset!r}; choose one of {', '.join(sorted(PRESETS))}")
+    return TrainConfig(
+        data=tuple(str(Path(d)) for d in args.data), out=str(args.out), preset=preset, base_channels=args.base_channels,
+        input_hw=parse_hw(args.input_size), batch_size=args.batch_size, lr=args.lr, plateau_window=args.plateau_window, loss=args.loss,
+        epochs=args.epochs, max_steps=args.max_steps, max_minutes=args.max_minutes, val_every=args.val_every,
+        val_fraction=args.val_fraction, split=args.split,
+        holdout=tuple(h for h in args.holdout.split(",") if h), seed=args.seed, augment=not args.no_augment,
+        workers=args.workers, amp=not args.no_amp, device=args.device,
+        init=str(args.init) if args.init else None, progress=not args.no_progress,
+    )
+
+
+def _main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from .trainer import Trainer
+
+    cfg = config_from_args(args)
+    result = Trainer(cfg, resume=args.resume).run()
+    print(f"done: {result['step']} steps, best validation Dice {result['best_dice']:.4f}, "
+          f"{result['wall_s'] / 60:.1f} min -> {result['out']}/best.pt")
+    return 0
 
 
 def main(argv=None) -> int:
-    print("usseg-train: not yet available", file=sys.stderr)
-    raise SystemExit(1)
+    raise SystemExit(run_cli(_main, argv))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,124 @@
+"""usseg-train on a tiny fixture dataset: outputs, group split, resume, fine-tuning, bad input."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+from segfix import make_dataset
+
+from train.cli import _main as train_main
+from usseg.cli_util import run_cli
+
+TINY = ["--preset", "tiny", "--input-size", "32x32", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("fx") / "d", n=24, size_hw=(48, 48), n_sweeps=4, empty_every=6)
+
+
+def train(args):
+    return run_cli(train_main, [str(a) for a in args])
+
+
+def test_writes_run_and_splits_by_sweep(data, tmp_path):
+    run = tmp_path / "run"
+    assert train(["--data", data, "--out", run, "--max-steps", 6, "--val-every", 3, *TINY]) == 0
+    for f in ("best.pt", "last.pt", "config.json", "split.json", "log.csv", "loss.png", "augment_preview.png"):
+        assert (run / f).is_file(), f
+    assert any((run / "tb").iterdir())
+    split = json.loads((run / "split.json").read_text())
+    rows = json.loads((data / "dataset.json").read_text())["frames"]
+    sweep = {r["name"]: r["sweep_id"] for r in rows}
+    tr = {sweep[n] for _, n in split["train"]}
+    va = {sweep[n] for _, n in split["val"]}
+    assert va and tr and not (tr & va)  # no sweep on both sides
+    with open(run / "log.csv") as f:
+        log = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in log] == [3, 6]
+    ck = torch.load(run / "last.pt", weights_only=True)
+    for k in ("model", "optimizer", "scheduler", "epoch", "step", "config", "model_config", "data_manifest_hash"):
+        assert k in ck
+    assert ck["scheduler"]["patience"] == 10 and ck["scheduler"]["threshold"] == 1e-4
+    assert ck["optimizer"]["param_groups"][0]["lr"] <= 1e-3
+
+
+def test_resume_continues_like_uninterrupted_run(data, tmp_path):
+    common = ["--data", data, "--val-every", 4, "--seed", 3, *TINY]
+    assert train([*common, "--out", tmp_path / "full", "--max-steps", 8]) == 0
+    assert train([*common, "--out", tmp_path / "part", "--max-steps", 4]) == 0
+    assert train([*common, "--out", tmp_path / "part", "--max-steps", 8, "--resume"]) == 0
+    a = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
+    b = torch.load(tmp_path / "part" / "last.pt", weights_only=True)
+    assert a["step"] == b["step"] == 8
+    for k in a["model"]:
+        assert torch.allclose(a["model"][k], b["model"][k], atol=1e-5), k
+
+
+def test_refuses_to_clobber_or_resume_with_other_config(data, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert train(["--data", data, "--out", run, "--max-steps", 2, *TINY]) == 0
+    before = (run / "last.pt").read_bytes()
+    assert train(["--data", data, "--out", run, "--max-steps", 2, *TINY]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert train(["--data", data, "--out", run, "--max-steps", 4, "--lr", "0.01", "--resume", *TINY]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "different config" in err[0] and "lr" in err[0]
+    assert (run / "last.pt").read_bytes() == before
+
+
+def test_bad_inputs_one_line_errors(data, tmp_path, capsys):
+    from usseg.dataset import write_frame
+
+    empty = tmp_path / "empty"
+    (empty / "images").mkdir(parents=True)
+    (empty / "masks").mkdir()
+    novessel = tmp_path / "novessel"
+    for i in range(4):
+        write_frame(novessel, f"n{i}", np.full((32, 32), 90, np.uint8), np.zeros((32, 32), np.uint8))
+    mismatch = tmp_path / "mismatch"
+    write_frame(mismatch, "a", np.zeros((32, 32), np.uint8), np.ones((32, 32), np.uint8))
+    write_frame(mismatch, "b", np.zeros((32, 32), np.uint8), np.ones((32, 32), np.uint8))
+    import cv2
+
+    cv2.imwrite(str(mismatch / "masks" / "b.png"), np.zeros((20, 20), np.uint8))
+    corrupt = tmp_path / "bad.pt"
+    corrupt.write_bytes(b"PK\x03\x04 truncated")
+    cases = [
+        (["--data", empty, "--max-steps", 1], "no frames"),
+        (["--data", novessel, "--max-steps", 1, "--split", "frame"], "no vessel"),
+        (["--data", mismatch, "--max-steps", 1, "--split", "frame"], "b.png"),
+        (["--data", data, "--max-steps", 1, "--preset", "gigantic"], "unknown preset"),
+        (["--data", data, "--max-steps", 1, "--init", corrupt], "bad.pt"),
+        (["--data", data], "run length"),
+    ]
+    for extra, msg in cases:
+        args = ["--out", tmp_path / "o", "--input-size", "32x32", "--no-progress", *extra]
+        if "--preset" not in extra:
+            args += ["--preset", "tiny"]
+        assert train(args) == 2, extra
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error:") and msg in err[0], (extra, err)
+    assert not (tmp_path / "o" / "last.pt").exists()
+
+
+def test_init_fine_tunes_from_checkpoint(data, tmp_path):
+    base = tmp_path / "base"
+    assert train(["--data", data, "--out", base, "--max-steps", 3, *TINY]) == 0
+    ft = tmp_path / "ft"
+    args = ["--data", data, "--out", ft, "--max-steps", 1, "--lr", "1e-9", "--input-size", "32x32", "--no-progress",
+            "--init", base / "best.pt"]
+    assert train(args) == 0  # preset taken from the checkpoint
+    a = torch.load(base / "best.pt", weights_only=True)["model"]
+    b = torch.load(ft / "last.pt", weights_only=True)["model"]
+    assert all(torch.allclose(a[k], b[k], atol=1e-4) for k in a)
+    assert train([*args[:3], tmp_path / "ft2", *args[4:], "--preset", "realtime"]) == 2  # architecture mismatch
+
+
+def test_frame_split_option(data, tmp_path):
+    run = tmp_path / "run"
+    assert train(["--data", data, "--out", run, "--max-steps", 1, "--split", "frame", *TINY]) == 0
+    split = json.loads((run / "split.json").read_text())
+    assert split["mode"] == "frame" and len(split["val"]) == round(0.1 * 24)
