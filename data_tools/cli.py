@@ -18,6 +18,10 @@ COMMANDS = [
     "data_tools.import_video",
     "data_tools.annotations",
     "data_tools.qa",
+    "data_tools.splits",
+    "data_tools.merge",
+    "data_tools.stats",
+    "data_tools.export_nnunet",
 ]
 
 

@@ -1,0 +1,136 @@
+"""``usseg-data export-nnunet DIR --out FOLDER [--dataset-id N]``: the nnU-Net v2 raw layout.
+
+Writes ``FOLDER/DatasetNNN_NAME/`` with ``imagesTr/CASE_0000.png``, ``labelsTr/CASE.png``
+(0 = background, 1 = vessel), ``dataset.json`` and ``splits_final.json``; frames of the
+``test`` split go to ``imagesTs``/``labelsTs``. The split follows the manifest
+(train/val, one fold) when it has one, else K folds grouped by recording, never by
+frame. Copy ``splits_final.json`` into ``nnUNet_preprocessed/DatasetNNN_NAME/`` after
+``nnUNetv2_plan_and_preprocess`` so nnU-Net uses the same split as usseg.
+PNG carries no spacing: nnU-Net treats the frames as natural 2-D images (spacing 1).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from usseg.atomic import atomic_write_png, atomic_write_text
+from usseg.cli_util import UsageError
+from usseg.dataset import load_pair, open_dataset
+
+from .importing import safe_name
+
+
+def folds_by_group(cases: dict[str, str], k: int, seed: int) -> list[dict]:
+    """K folds over groups (case -> group): every group's cases land in one fold's val."""
+    groups = sorted(set(cases.values()))
+    if len(groups) < 2:
+        raise UsageError("cannot make validation folds from a single recording; add recordings or a manifest split")
+    k = min(k, len(groups))
+    random.Random(seed).shuffle(groups)
+    sizes = {g: sum(1 for v in cases.values() if v == g) for g in groups}
+    fold_of, load = {}, [0] * k
+    for g in sorted(groups, key=lambda g: -sizes[g]):
+        f = int(np.argmin(load))
+        fold_of[g] = f
+        load[f] += sizes[g]
+    folds = []
+    for f in range(k):
+        val = sorted(c for c, g in cases.items() if fold_of[g] == f)
+        folds.append({"train": sorted(c for c, g in cases.items() if fold_of[g] != f), "val": val})
+    return folds
+
+
+def run(args) -> int:
+    idx = open_dataset(Path(args.dir))
+    if not idx.names:
+        raise UsageError(f"{args.dir}: dataset has no frames")
+    if not 1 <= args.dataset_id <= 999:
+        raise UsageError(f"--dataset-id {args.dataset_id}: nnU-Net needs 1..999")
+    name = f"Dataset{args.dataset_id:03d}_{safe_name(args.name)}"
+    out_root = Path(args.out)
+    target = out_root / name
+    existing = sorted(p.name for p in out_root.glob(f"Dataset{args.dataset_id:03d}_*")) if out_root.is_dir() else []
+    if existing and not args.overwrite:
+        raise UsageError(f"{out_root}: {existing[0]} already uses id {args.dataset_id}; pass --overwrite or another --dataset-id")
+    out_root.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{name}.staging-", dir=out_root))
+    try:
+        for d in ("imagesTr", "labelsTr"):
+            (stage / d).mkdir()
+        splits = {n: idx.rows.get(n, {}).get("split") for n in idx.names}
+        cases, case_group, train_cases, val_cases, test_n = {}, {}, [], [], 0
+        for n in tqdm(idx.names, desc="export-nnunet", unit="frame", disable=None):
+            case = safe_name(n)
+            if case in cases.values():
+                raise UsageError(f"{n}: two frames map to nnU-Net case {case!r}")
+            cases[n] = case
+            img, m = load_pair(idx, n)
+            if splits[n] == "test":
+                (stage / "imagesTs").mkdir(exist_ok=True)
+                (stage / "labelsTs").mkdir(exist_ok=True)
+                atomic_write_png(stage / "imagesTs" / f"{case}_0000.png", img)
+                atomic_write_png(stage / "labelsTs" / f"{case}.png", m.astype(np.uint8))
+                test_n += 1
+                continue
+            atomic_write_png(stage / "imagesTr" / f"{case}_0000.png", img)
+            atomic_write_png(stage / "labelsTr" / f"{case}.png", m.astype(np.uint8))
+            case_group[case] = idx.group_of(n)
+            (val_cases if splits[n] == "val" else train_cases).append(case)
+        if not case_group:
+            raise UsageError(f"{args.dir}: every frame is in the test split; nothing to train on")
+        if val_cases and train_cases and any(splits[n] == "train" for n in idx.names):
+            folds = [{"train": sorted(train_cases), "val": sorted(val_cases)}]
+            split_from = "manifest"
+        else:
+            folds = folds_by_group(case_group, args.folds, args.seed)
+            split_from = f"{len(folds)} folds by recording (seed {args.seed})"
+        ds_json = {
+            "channel_names": {"0": "ultrasound"},
+            "labels": {"background": 0, "vessel": 1},
+            "numTraining": len(case_group),
+            "file_ending": ".png",
+            "name": name,
+            "description": f"usseg export of {idx.root.resolve()} ({split_from})",
+            "reference": "usseg",
+            "overwrite_image_reader_writer": "NaturalImage2DIO",
+        }
+        if idx.info.get("pixel_spacing_mm"):
+            ds_json["usseg_pixel_spacing_mm"] = idx.info["pixel_spacing_mm"]
+        atomic_write_text(stage / "dataset.json", json.dumps(ds_json, indent=1) + "\n")
+        atomic_write_text(stage / "splits_final.json", json.dumps(folds, indent=1) + "\n")
+        old = None
+        if existing:
+            old = Path(tempfile.mkdtemp(prefix=".old-", dir=out_root))
+            for e in existing:
+                os.replace(out_root / e, old / e)
+        os.replace(stage, target)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if stage.exists():
+            shutil.rmtree(stage, ignore_errors=True)
+    print(f"{target}: {len(case_group)} training cases, {test_n} test cases; split: {split_from}")
+    print(f"  after nnUNetv2_plan_and_preprocess -d {args.dataset_id}, copy {target / 'splits_final.json'} into "
+          f"$nnUNet_preprocessed/{name}/")
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("export-nnunet", help="export to the nnU-Net v2 raw layout",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("dir")
+    p.add_argument("--out", required=True, help="nnUNet_raw folder")
+    p.add_argument("--dataset-id", type=int, default=501)
+    p.add_argument("--name", default="usseg")
+    p.add_argument("--folds", type=int, default=5, help="folds when the manifest has no train/val split")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset with this id")
+    p.set_defaults(func=run)

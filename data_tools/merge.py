@@ -1,0 +1,91 @@
+"""``usseg-data merge A B ... --out DIR``: one dataset from several, provenance kept.
+
+Names (and recording / sweep ids) are prefixed with the source folder name when
+they would collide (``--prefix always`` forces it), so leakage-free splits stay
+possible. Every row keeps ``merged_from`` (source dataset and original name);
+splits already assigned are kept. The result is staged next to ``--out`` and
+moved into place only when complete.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from tqdm import tqdm
+
+from usseg.cli_util import UsageError
+from usseg.dataset import IMAGE_DIR, MASK_DIR, open_dataset, write_manifest
+
+from .importing import safe_name
+
+
+def run(args) -> int:
+    out = Path(args.out)
+    if out.exists():
+        raise UsageError(f"{out}: already exists; merge writes a new dataset (choose another --out)")
+    sources = [open_dataset(Path(d)) for d in args.dirs]
+    if len(sources) < 2:
+        raise UsageError("merge needs at least two datasets")
+    tags = [safe_name(s.root.resolve().name) for s in sources]
+    if len(set(tags)) < len(tags):
+        tags = [f"{t}{i}" for i, t in enumerate(tags)]
+    seen: dict[str, int] = {}
+    for s in sources:
+        for n in s.names:
+            seen[n] = seen.get(n, 0) + 1
+    collide = any(v > 1 for v in seen.values())
+    prefix = args.prefix == "always" or (args.prefix == "auto" and collide)
+    if args.prefix == "never" and collide:
+        raise UsageError("frame names collide between the datasets; drop --prefix never")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.staging-", dir=out.parent))
+    try:
+        (stage / IMAGE_DIR).mkdir()
+        (stage / MASK_DIR).mkdir()
+        rows, sizes, spacings = [], set(), set()
+        bar = tqdm(total=sum(len(s) for s in sources), desc="merge", unit="frame", disable=None)
+        for s, tag in zip(sources, tags):
+            if s.info.get("image_size_hw"):
+                sizes.add(tuple(s.info["image_size_hw"]))
+            for n in s.names:
+                bar.update(1)
+                new = f"{tag}__{n}" if prefix else n
+                row = dict(s.rows.get(n, {}))
+                row["name"] = new
+                rec = row.get("recording") or s.group_of(n)
+                row["recording"] = f"{tag}__{rec}" if prefix else rec
+                if row.get("sweep_id") and prefix:
+                    row["sweep_id"] = f"{tag}__{row['sweep_id']}"
+                row["merged_from"] = {"dataset": str(s.root.resolve()), "name": n}
+                sp = s.spacing_of(n)
+                row.setdefault("pixel_spacing_mm", list(sp) if sp else None)
+                spacings.add(tuple(sp) if sp else None)
+                shutil.copy2(s.image_files[n], stage / IMAGE_DIR / f"{new}{s.image_files[n].suffix.lower()}")
+                shutil.copy2(s.mask_files[n], stage / MASK_DIR / f"{new}{s.mask_files[n].suffix.lower()}")
+                rows.append(row)
+        bar.close()
+        info = {"merged_from": [{"dataset": str(s.root.resolve()), "tag": t, "frames": len(s)} for s, t in zip(sources, tags)]}
+        if len(sizes) == 1:
+            info["image_size_hw"] = list(next(iter(sizes)))
+        if len(spacings) == 1 and None not in spacings:
+            info["pixel_spacing_mm"] = list(next(iter(spacings)))
+        write_manifest(stage, info, rows)
+        os.replace(stage, out)
+    finally:
+        if stage.exists():
+            shutil.rmtree(stage, ignore_errors=True)
+    print(f"{out}: {len(rows)} frames from {len(sources)} datasets" + (" (names prefixed)" if prefix else ""))
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("merge", help="merge datasets into a new one, keeping provenance",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("dirs", nargs="+", help="datasets to merge")
+    p.add_argument("--out", required=True)
+    p.add_argument("--prefix", choices=("auto", "always", "never"), default="auto",
+                   help="prefix names with the source folder name: on collision (auto), always, or never")
+    p.set_defaults(func=run)
