@@ -65,6 +65,7 @@ class KinematicScanner:
         self.stopped = False
         self.stop_reason = ""
         self.time_s = 0.0
+        self._fd = float(params.desired_force_n)
 
     # -- helpers --------------------------------------------------------------------
     def _surface_depth(self, p_base: np.ndarray) -> float:
@@ -108,7 +109,7 @@ class KinematicScanner:
             self._target = np.eye(4)
             return
         p = self.params
-        self._delta = p.desired_force_n / p.tissue_stiffness_n_per_mm
+        self._delta = self._fd / p.tissue_stiffness_n_per_mm
         self._T = self._on_surface(np.asarray(T_base_probe_mm, float), self._delta)
         self._target = self._T.copy()
 
@@ -120,6 +121,12 @@ class KinematicScanner:
             self._stop(bad)
             return
         self._target = np.asarray(T_base_probe_target_mm, float).copy()
+
+    def set_desired_force(self, force_n: float) -> None:
+        """Change F_d from now on (the force limit still applies)."""
+        if not np.isfinite(force_n):
+            raise ValueError(f"desired force must be finite, got {force_n}")
+        self._fd = float(force_n)
 
     def step(self, dt_s: float) -> None:
         if self.stopped or self._T is None:
@@ -139,7 +146,7 @@ class KinematicScanner:
             pos = T[:3, 3] + a * (self._target[:3, 3] - T[:3, 3])
             # normal direction: series springs impedance (K_z) + tissue (k_t)
             depth_sp = self._surface_depth(self._target[:3, 3])
-            delta_eq = max(0.0, (p.desired_force_n + p.stiffness_z_n_per_mm * depth_sp)
+            delta_eq = max(0.0, (self._fd + p.stiffness_z_n_per_mm * depth_sp)
                            / (p.tissue_stiffness_n_per_mm + p.stiffness_z_n_per_mm))
             self._delta += an * (delta_eq - self._delta)
             self._T = self._on_surface(make_transform(R, pos), self._delta)

@@ -30,6 +30,15 @@ class PlannerParams:
     max_turn_rate_deg_s: float = 90.0  # rate limit of the commanded orientation
     max_lead_mm: float = 4.0  # how far the marching set-point may run ahead of the probe
     max_centring_step_mm: float = 5.0  # clip of one Delta P (a wrong blob cannot yank the probe)
+    # Outer-loop integral action on the *measured* pose. A compliant arm settles away from
+    # its set-point by (friction + tissue drag) / K; with K_A = 2 Nm/rad about the probe
+    # axis that is degrees. The integrators shift the set-point until the measured pose
+    # matches the goal (0 disables them: the paper's plain set-point streaming).
+    integral_rot_per_s: float = 3.0
+    integral_rot_max_deg: float = 10.0
+    integral_rot_band_deg: float = 3.0  # integrate only near the goal (no wind-up while turning)
+    integral_pos_per_s: float = 3.0
+    integral_pos_max_mm: float = 3.0
 
 
 def surface_normal_from_points(points_mm: np.ndarray) -> np.ndarray:
@@ -77,6 +86,8 @@ class PosePlanner:
         self.march_point = T0[:3, 3].copy()
         self.centre_point = None  # base-frame point the probe centre should sit over (Eq. 8)
         self.moving = False
+        self.w_int = np.zeros(3)  # rotation-vector integral, probe frame (rad)
+        self.x_int = 0.0  # lateral integral along X_p (mm)
 
     def desired_rotation(self, direction) -> np.ndarray:
         """Y_p along n_v (sign continuous with the current marching direction), Z_p = -n_s."""
@@ -133,9 +144,41 @@ class PosePlanner:
         if self.centre_point is not None:
             off = float(np.dot(self.centre_point - T_meas[:3, 3], x_ax))
             off = float(np.clip(p.centring_gain * off, -p.max_centring_step_mm, p.max_centring_step_mm))
-            pos = pos + off * x_ax
-        return make_transform(self.R_cmd, pos)
+            if p.integral_pos_per_s > 0:
+                self.x_int = float(np.clip(self.x_int + p.integral_pos_per_s * off * dt_s,
+                                           -p.integral_pos_max_mm, p.integral_pos_max_mm))
+            pos = pos + (off + self.x_int) * x_ax
+        R_out = self.R_cmd
+        if p.integral_rot_per_s > 0:
+            e = _so3_log(T_meas[:3, :3].T @ self.R_cmd)
+            near = np.linalg.norm(e) < np.radians(p.integral_rot_band_deg)
+            w = self.w_int + p.integral_rot_per_s * e * dt_s if near else self.w_int
+            lim = np.radians(p.integral_rot_max_deg)
+            n = np.linalg.norm(w)
+            self.w_int = w if n <= lim else w * (lim / n)
+            R_out = self.R_cmd @ _so3_exp(self.w_int)
+        return make_transform(R_out, pos)
 
 
 def T_phantom_probe(T_base_phantom: np.ndarray, T_base_probe: np.ndarray) -> np.ndarray:
     return invert_transform(T_base_phantom) @ T_base_probe
+
+
+def _so3_log(R: np.ndarray) -> np.ndarray:
+    c = min(1.0, max(-1.0, 0.5 * (np.trace(R) - 1.0)))
+    th = np.arccos(c)
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if th < 1e-9:
+        return 0.5 * v
+    if np.pi - th < 1e-6:
+        return np.zeros(3)  # half turn: no meaningful small correction
+    return th / (2.0 * np.sin(th)) * v
+
+
+def _so3_exp(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    if th < 1e-12:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)

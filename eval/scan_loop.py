@@ -64,7 +64,7 @@ class SweepSpec:
     planner: PlannerParams = field(default_factory=PlannerParams)
     desired_force_n: float = 5.0
     force_limit_n: float = 25.0
-    push_mm_s: float = 0.0  # test hook: drive the set-point into the tissue at this rate
+    push_n_per_s: float = 0.0  # test hook: ramp the desired force up at this rate (proves the 25 N stop)
     max_duration_s: float = 0.0  # 0 = automatic from the length
 
 
@@ -413,9 +413,8 @@ def _loop(spec, phantom, simulator, segmenter, sc, pilot, T_base_phantom, settin
         tc0 = time.perf_counter()
         T_meas = sc.probe_pose_mm()
         T_cmd = pilot.target(T_meas, dt_c, t)
-        if spec.push_mm_s > 0:  # test hook: press into the tissue
-            T_cmd = T_cmd.copy()
-            T_cmd[:3, 3] += T_cmd[:3, 2] * spec.push_mm_s * max(t - fill_s, 0.0)
+        if spec.push_n_per_s > 0:  # test hook: press harder and harder
+            sc.set_desired_force(spec.desired_force_n + spec.push_n_per_s * max(t - fill_s, 0.0))
         if not np.all(np.isfinite(T_cmd)):
             raise _SweepEnd("stopped", "planner produced a NaN target pose; the set-point was not sent")
         sc.command(T_cmd)

@@ -1,0 +1,130 @@
+"""Centreline/radius estimator (Eq. 6/7): gradients, recovery, degenerate buffer, bounds, bias."""
+
+import numpy as np
+import pytest
+
+from eval.centerline import (CenterlineEstimator, CenterlineParams, RingBuffer, _basis, _direction_obj_rebased,
+                             _distances, cylinder_slices, fit_centerline, measure_stabilisation_bias,
+                             radius_objective, spread_clouds)
+from usseg.geometry import normalize
+
+
+def _angle(a, b):
+    return np.degrees(np.arccos(min(1.0, abs(float(np.dot(normalize(a), normalize(b)))))))
+
+
+def _tilted_axis(yaw_deg=25.0, pitch_deg=8.0):
+    y, p = np.radians(yaw_deg), np.radians(pitch_deg)
+    return normalize([np.sin(y) * np.cos(p), np.cos(y) * np.cos(p), np.sin(p)])
+
+
+def test_analytic_gradients_match_finite_differences():
+    rng = np.random.default_rng(3)
+    axis = _tilted_axis()
+    clouds = cylinder_slices(axis, 6.0, np.arange(10) * 1.5, [0, 1, 0], [1, 0, 0], noise_mm=0.1, rng=rng)
+    P = np.concatenate(clouds)
+    W = P - P.mean(0)
+    basis = _basis([0.2, 1.0, 0.0])
+    n_cur = normalize([0.35, 1.0, 0.1])
+    x = np.array([0.04, -0.03])
+    f, g = _direction_obj_rebased(x, W, 5.5, basis, n_cur, 1.0)
+    h = 1e-6
+    num = [(_direction_obj_rebased(x + h * e, W, 5.5, basis, n_cur, 1.0)[0]
+            - _direction_obj_rebased(x - h * e, W, 5.5, basis, n_cur, 1.0)[0]) / (2 * h) for e in np.eye(2)]
+    np.testing.assert_allclose(g, num, rtol=1e-5, atol=1e-8)
+    d, _, _ = _distances(W, axis)
+    xr = np.array([6.3, 0.2])
+    f, g = radius_objective(xr, d, 6.0, 1.0)
+    num = [(radius_objective(xr + h * e, d, 6.0, 1.0)[0] - radius_objective(xr - h * e, d, 6.0, 1.0)[0]) / (2 * h)
+           for e in np.eye(2)]
+    np.testing.assert_allclose(g, num, rtol=1e-5, atol=1e-8)
+
+
+def test_noisy_tilted_cylinder_recovers_direction_and_radius():
+    """Streaming like the loop: 0.2 mm per frame, 0.2 mm boundary noise, start 30 deg off."""
+    rng = np.random.default_rng(0)
+    axis = _tilted_axis(25.0, 8.0)
+    est = CenterlineEstimator(CenterlineParams(), initial_direction=[0.0, 1.0, 0.0])
+    # image planes normal to the start guess (y), marching along the true axis
+    for k in range(60):
+        est.push(cylinder_slices(axis, 7.5, [0.2 * k], [0, 1, 0], [1, 0, 0], noise_mm=0.2, rng=rng)[0])
+        if est.buffer.full:
+            fit = est.update()
+    assert _angle(fit.direction, axis) < 1.0
+    assert abs(fit.radius_mm - 7.5) < 0.15
+    assert abs(fit.radius_mean_mm - 7.5) < 0.15
+    assert not fit.degenerate
+
+
+def test_probe_paused_all_clouds_in_one_plane_is_handled():
+    """Paused probe, image plane 35 deg off the vessel: the clouds coincide (one plane).
+
+    Without motion the axis is unobservable; the estimator must flag it, keep the
+    previous direction instead of diving into the radial local minimum, and keep
+    the radius finite and inside its bounds."""
+    rng = np.random.default_rng(1)
+    axis = normalize([np.sin(np.radians(35)), np.cos(np.radians(35)), 0.0])
+    prev = np.array([0.0, 1.0, 0.0])
+    clouds = [cylinder_slices(axis, 7.5, [0.0], [0, 1, 0], [1, 0, 0], noise_mm=0.05, rng=rng)[0] for _ in range(20)]
+    p = CenterlineParams()
+    fit = fit_centerline(clouds, prev, None, p)
+    assert fit.degenerate
+    assert _angle(fit.direction, prev) < 1e-6
+    assert p.r_low_mm < fit.radius_mm <= p.r_high_mm + fit.eps_mm
+    assert np.isfinite(fit.radius_mm)
+    # the radial direction (in the image plane) is the trap the paper describes: never chosen
+    assert _angle(fit.direction, [1.0, 0.0, 0.0]) > 60.0
+    # once the probe moves along its Y axis, the estimate leaves the degenerate state and converges
+    est = CenterlineEstimator(p, initial_direction=prev)
+    for c in clouds:
+        est.push(c)
+    est.update()
+    for k in range(1, 40):
+        est.push(cylinder_slices(axis, 7.5, [0.2 * k], [0, 1, 0], [1, 0, 0], noise_mm=0.05, rng=rng)[0])
+        fit = est.update()
+    assert not fit.degenerate
+    assert _angle(fit.direction, axis) < 1.0
+
+
+def test_radius_bounds_lower_hard_upper_soft():
+    axis = np.array([0.0, 1.0, 0.0])
+    p = CenterlineParams(r_low_mm=3.0, r_high_mm=8.0)
+    small = cylinder_slices(axis, 1.5, np.arange(20) * 0.3, [0, 1, 0], [1, 0, 0])
+    f = fit_centerline(small, axis, 3.5, p)
+    assert f.radius_mm >= 3.0 - 1e-6
+    big = cylinder_slices(axis, 12.0, np.arange(20) * 0.3, [0, 1, 0], [1, 0, 0])
+    r = 8.0
+    for _ in range(30):  # streaming: the soft bound lets the estimate pass r_h (aneurysm case)
+        f = fit_centerline(big, axis, r, p)
+        r = f.radius_mm
+    assert f.radius_mm > 8.0 and f.eps_mm > 0
+    assert f.radius_mm <= p.r_high_mm + f.eps_mm + 1e-6
+    assert f.radius_mm < 12.0  # eps^2 still penalises the excess
+
+
+def test_spreading_keeps_clouds_on_the_cylinder():
+    axis = _tilted_axis(30.0, 0.0)
+    clouds = cylinder_slices(axis, 5.0, np.arange(5) * 0.5, [0, 1, 0], [1, 0, 0])
+    P = spread_clouds(clouds, 5.0)
+    d, _, _ = _distances(P - clouds[0].mean(0), axis)
+    np.testing.assert_allclose(d, 5.0, atol=1e-9)
+    c = [cl.mean(0) for cl in clouds]
+    spread = np.linalg.norm(P[-len(clouds[-1]):].mean(0) - c[0])
+    assert spread == pytest.approx(6.0 * np.linalg.norm(c[-1] - c[0]))
+
+
+def test_ring_buffer_keeps_newest():
+    rb = RingBuffer(3)
+    for k in range(5):
+        rb.push(np.full((4, 3), float(k)))
+    assert rb.full and len(rb) == 3
+    assert [c[0, 0] for c in rb.clouds] == [2.0, 3.0, 4.0]
+    with pytest.raises(ValueError):
+        rb.push(np.array([[np.nan, 0, 0]]))
+
+
+def test_stabilisation_does_not_bias_the_steady_state():
+    m = measure_stabilisation_bias(noise_mm=0.2, n_frames=120)
+    assert abs(m["bias_angle_deg"]) < 0.05
+    assert abs(m["bias_radius_mm"]) < 0.01
+    assert m["stabilised"]["angle_deg_mean"] < 1.0
