@@ -12,7 +12,7 @@ import sys
 
 from usseg.cli_util import run_cli
 
-COMMANDS: list[str] = ["eval.closed_loop"]
+COMMANDS: list[str] = ["eval.closed_loop", "eval.segment"]
 
 
 def build_parser() -> argparse.ArgumentParser:

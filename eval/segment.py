@@ -1,0 +1,203 @@
+"""``usseg-eval segment``: score an exported model on any images/ + masks/ folder.
+
+    usseg-eval segment --model MODEL.onnx --data DIR [--json OUT] [--threads N] [--save-masks FOLDER]
+
+Every frame goes through ``usseg.inference.SegmentationModel`` (the runtime
+the robot uses: resize to the network, threshold, largest blob), at the
+frame's own size. Reports Dice mean ± SD, IoU, HD95 and ASSD in mm (the
+conventions of ``usseg.metrics``), per-recording means when the manifest names
+recordings (dataset.json rows or a manifest.csv ``sequence`` column), the
+median and p95 latency per frame (whole wrapper call, after warm-up), a
+per-image CSV, and an overlay sheet of the worst and best frames. The printed
+table has the layout of the paper's Table I.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from usseg.atomic import atomic_write_bytes, atomic_write_json, atomic_write_png, atomic_write_text
+from usseg.cli_util import UsageError
+from usseg.dataset import load_pair, open_dataset
+from usseg.inference import SegmentationModel
+from usseg.metrics import recording_groups, score_frame, summarise
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("segment", help="Dice/IoU/HD95/ASSD and latency of an ONNX model on a dataset folder",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("--model", required=True, type=Path, help="model exported by usseg-export onnx")
+    p.add_argument("--data", required=True, type=Path, help="folder with images/ and masks/ (any size)")
+    p.add_argument("--json", type=Path, default=None, help="write the summary JSON here (CSV and sheet go beside it)")
+    p.add_argument("--csv", type=Path, default=None, help="per-image CSV (default: beside --json)")
+    p.add_argument("--sheet", type=Path, default=None, help="overlay sheet PNG of worst/best frames (default: beside --json)")
+    p.add_argument("--save-masks", type=Path, default=None, metavar="FOLDER",
+                   help="write predicted masks (0/255 PNG, same names, input size)")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (default 2)")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--spacing-mm", default=None, metavar="LAT,AX",
+                   help="pixel spacing of the input frames when the dataset has none (mm per column,row)")
+    p.add_argument("--groups", default="", metavar="REC[,REC]", help="score only these recordings")
+    p.add_argument("--name", default=None, help="dataset label in the table (default: folder name)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=run)
+
+
+def _spacing_for(index, name, image_hw, args_spacing, meta):
+    sp = index.spacing_of(name)
+    if sp:
+        return tuple(sp), "dataset"
+    if args_spacing:
+        return args_spacing, "--spacing-mm"
+    msp = meta.get("pixel_spacing_mm")
+    if msp:
+        h_net, w_net = meta["input_hw"]
+        return (msp[0] * w_net / image_hw[1], msp[1] * h_net / image_hw[0]), "model (scaled; assumes the training field of view)"
+    return (1.0, 1.0), "unknown (distances in pixels)"
+
+
+def overlay(image, ref, pred, label):
+    rgb = cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+    for m, colour in ((ref, (0, 255, 0)), (pred, (255, 40, 40))):
+        cnts, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(rgb, cnts, -1, colour, max(1, image.shape[0] // 200))
+    return rgb, label
+
+
+def write_sheet(path: Path, tiles: list) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(tiles)
+    cols = min(4, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 3.1 * rows), squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, (rgb, label) in zip(axes.ravel(), tiles):
+        ax.imshow(rgb)
+        ax.set_title(label, fontsize=7)
+    fig.suptitle("green: reference, red: prediction (top: worst, bottom: best)", fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def evaluate(model: SegmentationModel, data: Path, spacing_mm=None, groups_filter=(), save_masks: Path | None = None,
+             progress: bool = True) -> tuple[dict, list[dict], list]:
+    index = open_dataset(data)
+    if not index.names:
+        raise UsageError(f"{data}: dataset has no frames in images/")
+    groups = recording_groups(index)
+    names = [n for n in index.names if not groups_filter or groups[n] in groups_filter]
+    if not names:
+        raise UsageError(f"{data}: no frame belongs to --groups {','.join(groups_filter)}")
+    warm = load_pair(index, names[0])[0]
+    for _ in range(3):
+        model.segment(warm)
+    rows, scores, keep = [], [], []
+    spacing_source = set()
+    for name in tqdm(names, desc="segment", disable=not progress, mininterval=2):
+        image, ref = load_pair(index, name)
+        t0 = time.perf_counter()
+        seg = model.segment(image)
+        lat = (time.perf_counter() - t0) * 1e3
+        sp, src = _spacing_for(index, name, image.shape, spacing_mm, model.metadata)
+        spacing_source.add(src)
+        s = score_frame(seg.mask, ref, sp)
+        s_all = score_frame(seg.all_blobs_mask, ref, sp)
+        scores.append(s)
+        rows.append({"name": name, "recording": groups[name], **s.to_dict(), "dice_all_blobs": s_all.dice,
+                     "n_blobs": seg.n_blobs, "latency_ms": lat, "spacing_lat_mm": sp[0], "spacing_ax_mm": sp[1]})
+        keep.append((name, s.dice))
+        if save_masks is not None:
+            atomic_write_png(Path(save_masks) / f"{name}.png", seg.mask * 255)
+    lat = np.array([r["latency_ms"] for r in rows])
+    summary = {
+        **summarise(scores),
+        "dice_all_blobs_mean": float(np.mean([r["dice_all_blobs"] for r in rows])),
+        "latency_ms_median": float(np.median(lat)),
+        "latency_ms_p95": float(np.percentile(lat, 95)),
+        "latency_ms_mean": float(lat.mean()),
+        "threads": model.session.get_session_options().intra_op_num_threads,
+        "providers": model.providers,
+        "spacing_source": sorted(spacing_source),
+        "model": str(model.path),
+        "preset": model.metadata.get("preset"),
+        "data": str(data),
+    }
+    per_rec = {}
+    for g in sorted({r["recording"] for r in rows}):
+        su = summarise([s for s, r in zip(scores, rows) if r["recording"] == g])
+        per_rec[g] = {k: su[k] for k in ("n_images", "dice_mean", "dice_sd", "iou_mean", "hd95_mm_mean", "assd_mm_mean")}
+    if len(per_rec) < len(rows):  # only meaningful when recordings group several frames
+        summary["per_recording"] = per_rec
+        summary["dice_mean_of_recordings"] = float(np.mean([v["dice_mean"] for v in per_rec.values()]))
+    order = sorted(range(len(rows)), key=lambda k: rows[k]["dice"])
+    picks = order[:4] + [k for k in order[-4:] if k not in order[:4]]
+    tiles = []
+    for k in picks:
+        image, ref = load_pair(index, rows[k]["name"])
+        pred = model.segment(image).mask
+        tiles.append(overlay(image, ref, pred, f"{rows[k]['name']}  Dice {rows[k]['dice']:.3f}"))
+    return summary, rows, tiles
+
+
+def table_i(summary: dict, label: str) -> str:
+    """The layout of the paper's Table I, plus IoU and the distances."""
+    lines = [
+        "Performance of Segmentation Algorithm",
+        f"{'Dataset':<24} {'Dice Coefficient':>18} {'Time (ms)':>10} {'IoU':>7} {'HD95 (mm)':>10} {'ASSD (mm)':>10} {'n':>5}",
+        f"{label:<24} {summary['dice_mean']:>10.2f}±{summary['dice_sd']:<7.2f} {summary['latency_ms_median']:>10.1f} "
+        f"{summary['iou_mean']:>7.3f} {summary['hd95_mm_mean']:>10.2f} {summary['assd_mm_mean']:>10.2f} {summary['n_images']:>5}",
+    ]
+    for g, v in summary.get("per_recording", {}).items():
+        lines.append(f"  {g[:22]:<22} {v['dice_mean']:>10.2f}±{v['dice_sd']:<7.2f} {'':>10} {v['iou_mean']:>7.3f} "
+                     f"{v['hd95_mm_mean']:>10.2f} {v['assd_mm_mean']:>10.2f} {v['n_images']:>5}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    spacing = None
+    if args.spacing_mm:
+        try:
+            spacing = tuple(float(v) for v in args.spacing_mm.split(","))
+            assert len(spacing) == 2 and min(spacing) > 0
+        except (ValueError, AssertionError):
+            raise UsageError(f"--spacing-mm {args.spacing_mm!r}: expected two positive numbers LAT,AX") from None
+    model = SegmentationModel(args.model, threads=args.threads, device=args.device)
+    groups = tuple(g for g in args.groups.split(",") if g)
+    summary, rows, tiles = evaluate(model, args.data, spacing, groups, args.save_masks, not args.no_progress)
+    label = args.name or Path(args.data).name
+    print(table_i(summary, label))
+    print(f"latency per frame: median {summary['latency_ms_median']:.2f} ms, p95 {summary['latency_ms_p95']:.2f} ms "
+          f"({summary['threads']} threads, {summary['providers'][0]}); spacing from {', '.join(summary['spacing_source'])}")
+    base = args.json.with_suffix("") if args.json else None
+    csv_path = args.csv or (Path(f"{base}_per_image.csv") if base else None)
+    sheet = args.sheet or (Path(f"{base}_overlays.png") if base else None)
+    if csv_path:
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=list(rows[0].keys()))
+        w.writeheader()
+        w.writerows(rows)
+        atomic_write_text(csv_path, buf.getvalue())
+        print(f"per-image CSV: {csv_path}")
+    if sheet:
+        write_sheet(sheet, tiles)
+        print(f"overlay sheet: {sheet}")
+    if args.json:
+        atomic_write_json(args.json, {**summary, "table": table_i(summary, label).splitlines()})
+        print(f"summary JSON: {args.json}")
+    return 0
