@@ -175,3 +175,17 @@ def test_raw_eq4_setpoint_mode_settles_at_the_series_spring_force():
     delta = (kz * d + 5.0) / (kz + kt)
     assert sc.contact_force_n() == pytest.approx(kt * delta, rel=0.01)
     assert sc.indentation_mm() == pytest.approx(delta * 1e3, rel=0.01)
+
+
+def test_speed_and_path_deviation_monitors_stop_like_sunrise():
+    sc = ImpedanceScanner(ScannerParams(max_cartesian_speed_mm_s=100.0, max_setpoint_speed_mm_s=1e6), Phantom.paper())
+    sc.reset(pose())
+    sc.command(pose(y=60.0))  # a set-point jump: the 1000 N/m spring accelerates the arm past 100 mm/s
+    sc.step(0.5)
+    assert sc.stopped and "Cartesian speed" in sc.stop_reason
+    sc = ImpedanceScanner(ScannerParams(max_path_deviation_mm=50.0, max_setpoint_speed_mm_s=1e6), Phantom.paper())
+    sc.reset(pose())
+    sc.command(pose(y=70.0))
+    sc.step(0.05)
+    assert sc.stopped and "path deviation" in sc.stop_reason
+    assert abs(sc.probe_pose_mm()[1, 3]) < 5.0  # stopped before it had moved far
