@@ -189,3 +189,21 @@ def test_speed_and_path_deviation_monitors_stop_like_sunrise():
     sc.step(0.05)
     assert sc.stopped and "path deviation" in sc.stop_reason
     assert abs(sc.probe_pose_mm()[1, 3]) < 5.0  # stopped before it had moved far
+
+
+def test_joint_torque_force_estimate_matches_the_contact_with_an_exact_model():
+    exact = ImpedanceScanner(ScannerParams(model_error=0.0, joint_friction=False), Phantom.paper())
+    exact.reset(pose())
+    exact.step(0.3)
+    assert exact.estimated_wrench() == pytest.approx(exact.wrench(), abs=0.02)
+    real = ImpedanceScanner(ScannerParams(), Phantom.paper())  # 5 % model error + unknown friction
+    real.reset(pose())
+    real.step(0.3)
+    err = np.linalg.norm(real.estimated_wrench()[:3] - real.wrench()[:3])
+    assert 0.05 < err < 5.0  # a few N at most, like a real iiwa's external-force read-out
+    # the stop can be driven by the estimate, as on the robot
+    sc = ImpedanceScanner(ScannerParams(force_limit_source="estimated"), Phantom.paper())
+    sc.reset(pose())
+    sc.set_desired_force(35.0)
+    sc.step(1.0)
+    assert sc.stopped and "contact force" in sc.stop_reason and sc.max_force_n < 31.0

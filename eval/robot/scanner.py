@@ -10,7 +10,10 @@ SmartServo's trajectory generator and interpolated linearly (slerp for rotation)
 to 1 kHz. Safety monitors stop the robot (joint hold at the configuration where
 it stopped, set-points ignored from then on) and record the reason: contact
 force above ``force_limit_n``, joint limit, Cartesian speed, path deviation,
-NaN or unreachable set-point, non-finite state.
+NaN or unreachable set-point, non-finite state. The force monitor reads the tissue
+model's contact force by default, or (``force_limit_source="estimated"``) the
+external force estimated from joint torques and the controller's imperfect model,
+as the real robot does (``estimated_wrench()``).
 """
 
 from __future__ import annotations
@@ -72,6 +75,7 @@ class ScannerParams:
     joint_friction_scale: float = 1.0  # scale of that friction (the iiwa's torque loop suppresses part of it)
     contact_points: tuple = (7, 3)  # face grid along x (array) and y (elevation)
     stiffening_mm: float = 0.0  # tissue stiffening length (0 = linear spring)
+    force_limit_source: str = "contact"  # "contact": the tissue model's force; "estimated": joint-torque-sensor estimate
 
     def validate(self) -> "ScannerParams":
         if not self.physics_rate_hz > 0 or not self.setpoint_rate_hz > 0:
@@ -83,6 +87,8 @@ class ScannerParams:
             )
         if not self.force_limit_n > 0:
             raise ScannerError(f"force_limit_n must be > 0, got {self.force_limit_n}")
+        if self.force_limit_source not in ("contact", "estimated"):
+            raise ScannerError(f"force_limit_source must be 'contact' or 'estimated', got {self.force_limit_source!r}")
         if not 0 <= self.model_error < 0.5:
             raise ScannerError(f"model_error must be in [0, 0.5), got {self.model_error}")
         if self.T_base_phantom_mm is not None:
@@ -165,6 +171,8 @@ class ImpedanceScanner:
         self._qfrc = np.zeros(self.model.nv)
         self._ready = False
         self._fd = float(p.desired_force_n)
+        self._tau_ext_hat = np.zeros(self.model.nv)
+        self._J_last = None
         self.stopped = False
         self.stop_reason = ""
         self.time_s = 0.0
@@ -279,6 +287,8 @@ class ImpedanceScanner:
         self.stop_reason = ""
         self._hold_q = None
         self.max_force_n = 0.0
+        self._tau_ext_hat = np.zeros(self.model.nv)
+        self._J_last = None
         self._pending = 0.0
         self._step_count = 0
         self._sp_x, self._sp_R = T_m[:3, 3].copy(), T_m[:3, :3].copy()  # interpolated set-point
@@ -399,6 +409,17 @@ class ImpedanceScanner:
         """(6,) wrench the probe applies to the tissue: force N, torque Nm about the probe origin, base frame."""
         return -np.concatenate([self.contact.force_b, self.contact.torque_b])
 
+    def _estimate_wrench_on_probe(self) -> np.ndarray:
+        if self._J_last is None:
+            return np.zeros(6)
+        return np.linalg.lstsq(self._J_last.T, self._tau_ext_hat, rcond=None)[0]
+
+    def estimated_wrench(self) -> np.ndarray:
+        """(6,) like ``wrench()`` but estimated from joint torques and the controller's model (what KUKA's
+        "external force" read-out gives): pinv(J^T) (tau - M^ q_ddot - C^ q_dot - g^), sign as wrench()."""
+        self._require_ready()
+        return -self._estimate_wrench_on_probe()
+
     def indentation_mm(self) -> float:
         """Mean indentation of the probe face into the surface (mm); what the renderer compresses by."""
         return self.contact.mean_indentation_mm()
@@ -467,6 +488,7 @@ class ImpedanceScanner:
         lim = self.q_lim - np.deg2rad(p.joint_limit_margin_deg)
         dev_max = p.max_path_deviation_mm * 1e-3
         follow = p.force_mode == "follow"
+        estimated = p.force_limit_source == "estimated"
         for _ in range(n):
             if self._step_count % self._steps_per_sp == 0 and not self.stopped:
                 self._new_segment()
@@ -482,6 +504,8 @@ class ImpedanceScanner:
             fmag = math.sqrt(f_c[0] * f_c[0] + f_c[1] * f_c[1] + f_c[2] * f_c[2])
             if fmag > self.max_force_n:
                 self.max_force_n = fmag
+            if estimated:  # the real robot only knows its joint-torque-sensor estimate (one step old)
+                fmag = float(np.linalg.norm(self._estimate_wrench_on_probe()[:3]))
             if not self.stopped:
                 code, idx, val = monitor_kernel(q, qd, lim, ctl.v, vmax, self._sp_x, ctl.x, self._sp_R[:, 2].copy(),
                                                 follow, dev_max, fmag, p.force_limit_n)
@@ -495,6 +519,11 @@ class ImpedanceScanner:
             self._qfrc[:] = ctl.jacp.T @ f_c + ctl.jacr.T @ t_c
             d.qfrc_applied[:] = tau + self._qfrc
             mj.mj_step(m, d)
+            # joint-torque-sensor view of the external torque: the controller model's inverse
+            # dynamics (M^ q_ddot + C^ q_dot + g^) minus the applied motor torque; friction and
+            # model errors show up in it, as on the real robot
+            self._tau_ext_hat = ctl.M @ d.qacc + ctl.d.qfrc_bias - tau
+            self._J_last = ctl.J
             self._step_count += 1
             self.time_s += dt
             if not math.isfinite(d.qpos.sum() + d.qvel.sum()):
