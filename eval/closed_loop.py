@@ -66,6 +66,8 @@ def add_parser(subparsers) -> None:
                    help="steady state begins this long after the robot starts moving")
     p.add_argument("--record", default=None, help="MCAP per sweep: all, none or first:N (default: phantom all, else first:5)")
     p.add_argument("--record-image-every", type=int, default=5, help="write every K-th image and mask to the MCAP")
+    p.add_argument("--normal-source", choices=("given", "contacts"), default="given",
+                   help="surface normal: given (known flat phantom) or estimated from three touched contact points")
     p.add_argument("--no-compression", action="store_true", help="render without tissue compression")
     p.add_argument("--out", required=True, help="report folder (metrics.json, plots, mcap/)")
     p.set_defaults(func=run)
@@ -115,6 +117,7 @@ def run(args) -> int:
     base = SweepSpec(robot=robot, segmenter=segmenter, scenario=args.scenario, radius_mm=radius,
                      depth_mm=args.depth_mm, length_mm=length, lost_timeout_s=args.lost_timeout_s, seed=args.seed,
                      record_image_every=args.record_image_every, desired_force_n=args.force_n,
+                     normal_source=args.normal_source,
                      centerline=replace(CenterlineParams(), ring_size=args.ring_size),
                      compression=not args.no_compression and args.protocol != "simulation")
     base = replace(base, **scenario_overrides(args.scenario))

@@ -120,10 +120,10 @@ class OperatorPilot:
     heading_drift_deg_sqrt_s = 4.0
     heading_bias_max_deg = 20.0
     heading_gain_per_s = 1.0
-    centring_deadband_mm = 2.0
+    centring_deadband_mm = 3.0
     centring_noise_mm = 0.8
-    centring_drift_mm_sqrt_s = 1.2
-    centring_bias_max_mm = 5.0
+    centring_drift_mm_sqrt_s = 2.0
+    centring_bias_max_mm = 8.0
     centring_gain_per_s = 1.2
     speed_wander = 0.3
 
@@ -200,15 +200,16 @@ def _run_one(spec):
     """Worker entry: one sweep (simulator and model cached per process)."""
     from .scan_loop import ModelSegmenter, OracleSegmenter, run_sweep
 
-    key = (spec.scenario, spec.radius_mm, spec.depth_mm, spec.seed if False else 0, spec.start_arclength_mm,
-           spec.length_mm, spec.compression)
+    key = (spec.scenario, spec.radius_mm, spec.depth_mm, spec.seed, spec.start_arclength_mm, spec.length_mm,
+           spec.compression)
     try:
         if key not in _WORKER_CACHE:
             from usseg.simulator import Effects, Simulator
 
-            ph = build_phantom(spec.scenario, spec.radius_mm, spec.depth_mm, seed=0, start_mm=spec.start_arclength_mm,
-                               length_mm=spec.length_mm)
-            _WORKER_CACHE.clear() if len(_WORKER_CACHE) > 8 else None
+            ph = build_phantom(spec.scenario, spec.radius_mm, spec.depth_mm, seed=spec.seed,
+                               start_mm=spec.start_arclength_mm, length_mm=spec.length_mm)  # speckle differs per sweep
+            for k in [k for k in _WORKER_CACHE if k[0] != "seg"]:
+                del _WORKER_CACHE[k]
             _WORKER_CACHE[key] = (ph, Simulator(ph, Effects(compression=spec.compression)))
         ph, sim = _WORKER_CACHE[key]
         skey = ("seg", spec.segmenter)

@@ -66,6 +66,7 @@ class SweepSpec:
     force_limit_n: float = 25.0
     push_n_per_s: float = 0.0  # test hook: ramp the desired force up at this rate (proves the 25 N stop)
     max_duration_s: float = 0.0  # 0 = automatic from the length
+    normal_source: str = "given"  # "given" (known flat phantom) | "contacts" (3 touched points, as the paper)
 
 
 @dataclass
@@ -237,7 +238,12 @@ def run_sweep(spec: SweepSpec, phantom=None, segmenter=None, simulator=None) -> 
         if sc.stopped:
             raise _SweepEnd("stopped", f"robot could not reach the start pose: {sc.stop_reason}")
         T_start = sc.probe_pose_mm()
-        n_s = T_base_phantom[:3, :3] @ phantom.surface.normal(T_pp0[0, 3], T_pp0[1, 3])
+        if spec.normal_source == "contacts":
+            n_s = _touch_normal(sc, T_start)
+            sc.reset(T_start)
+            T_start = sc.probe_pose_mm()
+        else:
+            n_s = T_base_phantom[:3, :3] @ phantom.surface.normal(T_pp0[0, 3], T_pp0[1, 3])
         if spec.pilot == "robot":
             pilot = RobotPilot(spec, T_start, n_s)
         elif spec.pilot == "operator":
@@ -429,6 +435,22 @@ def _loop(spec, phantom, simulator, segmenter, sc, pilot, T_base_phantom, settin
             log.end = ("stopped", f"timeout: {spec.length_mm:g} mm not covered in {max_t:.1f} s "
                                   f"(travelled {log.travelled:.1f} mm)")
             break
+
+
+def _touch_normal(sc, T_start, spacing_mm: float = 15.0):
+    """The paper's surface normal: the plane through three points touched with the probe
+    (here: the settled probe tip at three poses around the start)."""
+    from .planner import surface_normal_from_points
+
+    pts = []
+    for dx, dy in ((0.0, 0.0), (spacing_mm, 0.0), (0.0, spacing_mm)):
+        T = T_start.copy()
+        T[:3, 3] += dx * T_start[:3, 0] + dy * T_start[:3, 1]
+        sc.reset(T)
+        if sc.stopped:
+            raise _SweepEnd("stopped", f"robot stopped while touching the surface: {sc.stop_reason}")
+        pts.append(sc.probe_pose_mm()[:3, 3])
+    return surface_normal_from_points(np.array(pts))
 
 
 def pilot_buffer(pilot):

@@ -1,0 +1,69 @@
+"""Per-frame cost of the centreline optimiser and of the whole closed loop.
+
+    python benchmarks/bench_closed_loop.py [--model M.onnx] [--robot mujoco|kinematic] [--length-mm 60]
+
+Prints median and p95 ms of: the Eq. 6 solve on a full ring buffer (tick-tock
+SLSQP, analytic gradients) and, from one real sweep, render / segment / fit /
+control and their sum per image frame (the paper's loop: 32 ms; the goal:
+<= 20 ms, i.e. 50 fps, so a sweep simulates at least in real time).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def bench_optimiser(n_runs: int = 300, seed: int = 0) -> np.ndarray:
+    from eval.centerline import CenterlineParams, cylinder_slices, fit_centerline
+    from usseg.geometry import normalize
+
+    rng = np.random.default_rng(seed)
+    p = CenterlineParams()
+    axis = normalize([0.3, 1.0, 0.05])
+    ms = []
+    for k in range(n_runs):
+        clouds = cylinder_slices(axis, 7.5, 0.2 * np.arange(p.ring_size) + 0.2 * k, [0, 1, 0], [1, 0, 0],
+                                 n_points=p.points_per_cloud, noise_mm=0.15, rng=rng)
+        prev = normalize(axis + rng.normal(0, 0.02, 3))
+        t0 = time.perf_counter()
+        fit_centerline(clouds, prev, 7.4, p)
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return np.array(ms)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default=None, help="ONNX model for the segment step (default: oracle masks)")
+    ap.add_argument("--robot", default="mujoco", choices=("mujoco", "kinematic"))
+    ap.add_argument("--length-mm", type=float, default=60.0)
+    ap.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
+    args = ap.parse_args()
+
+    opt = bench_optimiser()
+    print(f"optimiser (N_R=20 clouds x 48 points, 2 tick-tock rounds): median {np.median(opt):.2f} ms, "
+          f"p95 {np.percentile(opt, 95):.2f} ms")
+
+    from eval.scan_loop import ModelSegmenter, SweepSpec, run_sweep
+
+    seg = ModelSegmenter(args.model, threads=args.threads) if args.model else None
+    spec = SweepSpec(robot=args.robot, segmenter=args.model or "oracle", initial_error_deg=30.0,
+                     length_mm=args.length_mm)
+    run_sweep(SweepSpec(robot=args.robot, length_mm=5.0), segmenter=seg)  # warm-up (numba, onnxruntime)
+    t0 = time.perf_counter()
+    r = run_sweep(spec, segmenter=seg)
+    wall = time.perf_counter() - t0
+    print(f"sweep: {r.status} {r.stop_reason} | robot {args.robot} | segment {'model' if args.model else 'oracle'} | "
+          f"{r.duration_s:.1f} s simulated in {wall:.1f} s wall ({r.duration_s / wall:.2f}x real time)")
+    for k in ("render", "segment", "fit", "control", "total"):
+        v = r.timing_ms.get(k, np.zeros(0))
+        if len(v):
+            print(f"  {k:8s} median {np.median(v):6.2f} ms   p95 {np.percentile(v, 95):6.2f} ms")
+    tot = r.timing_ms["total"]
+    print(f"  => loop {1000.0 / np.median(tot):.0f} fps at the median (paper: 32 ms, ~31 fps)")
+
+
+if __name__ == "__main__":
+    main()
