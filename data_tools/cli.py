@@ -22,6 +22,7 @@ COMMANDS = [
     "data_tools.merge",
     "data_tools.stats",
     "data_tools.export_nnunet",
+    "data_tools.prelabel",
 ]
 
 
