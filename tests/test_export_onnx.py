@@ -89,3 +89,17 @@ def test_truncated_onnx_is_rejected(tmp_path):
     (tmp_path / "t.onnx").write_bytes(data[: len(data) // 3])
     with pytest.raises(ModelFileError):
         SegmentationModel(tmp_path / "t.onnx")
+
+
+def test_fp16_int8_variants_keep_metadata(tmp_path):
+    from segfix import make_dataset
+
+    from train.variants import export_variants
+
+    data = make_dataset(tmp_path / "d", n=6, size_hw=(64, 64))
+    export_checkpoint(tiny_checkpoint(tmp_path / "best.pt"), tmp_path / "m.onnx", log=lambda s: None)
+    rep = export_variants(tmp_path / "m.onnx", fp16=True, int8=True, data=data, threads=1, log=lambda s: None)
+    for v in ("fp16", "int8"):
+        assert {"dice", "dice_change", "latency_ms_median"} <= set(rep[v])
+        sm = SegmentationModel(rep[v]["path"], threads=1)
+        assert sm.metadata["variant"].startswith(v) and sm.segment(np.zeros((40, 40), np.uint8)).mask.shape == (40, 40)

@@ -42,3 +42,7 @@ def _main(argv=None) -> int:
 
 def main(argv=None) -> int:
     raise SystemExit(run_cli(_main, argv))
+
+
+if __name__ == "__main__":
+    main()
