@@ -33,7 +33,6 @@ from usseg.dataset import (
     DatasetError,
     read_manifest,
     resize_pair,
-    write_frame,
     write_manifest,
 )
 
@@ -179,7 +178,11 @@ class StagedDataset:
         h, w = image.shape
         src_sp = self.source_spacing((h0, w0))
         spacing = None if src_sp is None else [round(src_sp[0] * w0 / w, 6), round(src_sp[1] * h0 / h, 6)]
-        write_frame(self.stage, name, image, mask)
+        if image.dtype != np.uint8 or image.ndim != 2:
+            raise DatasetError(f"{name}: image must be 2-D uint8, got {image.dtype} {image.shape}")
+        # staged files skip the per-file fsync of usseg.atomic: commit() flushes them all at once
+        _write_png_fast(self.stage / IMAGE_DIR / f"{name}.png", image)
+        _write_png_fast(self.stage / MASK_DIR / f"{name}.png", mask * 255)
         full = {
             "name": name,
             **row,
@@ -220,6 +223,7 @@ class StagedDataset:
             info["skipped"] = skipped
         else:
             info.pop("skipped", None)
+        _flush_to_disk(self.stage)
         if self.existing is None and not self.out.exists():
             write_manifest(self.stage, info, list(rows_by_name.values()))
             os.replace(self.stage, self.out)
@@ -233,6 +237,25 @@ class StagedDataset:
             os.replace(self.stage / MASK_DIR / f"{n}.png", self.out / MASK_DIR / f"{n}.png")
         write_manifest(self.out, info, list(rows_by_name.values()))
         return self.report
+
+
+def _write_png_fast(path: Path, image: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise OSError(f"could not encode PNG for {path}")
+    with open(path, "wb") as f:
+        f.write(buf.tobytes())
+
+
+def _flush_to_disk(folder: Path) -> None:
+    """Make every staged file durable before it is moved into place: one sync instead of one per file."""
+    if hasattr(os, "sync"):
+        os.sync()
+        return
+    for p in folder.rglob("*"):  # pragma: no cover - non-POSIX
+        if p.is_file():
+            with open(p, "rb+") as f:
+                os.fsync(f.fileno())
 
 
 def recording_from_name(stem: str) -> str:
