@@ -264,6 +264,10 @@ def _prepare_out(out: Path, cfg: SimConfig) -> None:
         read_manifest(out)
     except DatasetError as e:
         raise UsageError(str(e)) from None
+    # a killed run may have left temporary files of frames it was writing
+    for sub in ("images", "masks"):
+        for tmp in (out / sub).glob(".*.tmp") if (out / sub).is_dir() else ():
+            tmp.unlink(missing_ok=True)
     cfg_path = out / CONFIG_NAME
     mine = {"generator": "usseg-data simulate", "config": cfg.to_dict()}
     if cfg_path.exists():

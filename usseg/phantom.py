@@ -57,8 +57,8 @@ class TissueParams:
     attenuation_db_cm_mhz: float = 0.5
     density_variation: float = 0.25  # std of the slowly varying log-echogenicity (nepers)
     variation_scale_mm: float = 4.0  # correlation length of that variation
-    clump_size_mm: float = 0.45  # pulp floc size (lattice cell of the clump field)
-    clump_gain: float = 4.0  # amplitude of a floc relative to the diffuse speckle
+    clump_size_mm: float = 0.6  # lattice cell of the floc field (flocs ~0.5 mm across)
+    clump_gain: float = 3.0  # amplitude of a floc relative to the diffuse speckle
     lumen_echogenicity: float = 0.006  # water / blood-mimicking fluid clutter: -44 dB of the gel
     contact_stiffness_n_per_mm: float = 2.0  # probe force -> surface indentation
     compression_depth_mm: float = 30.0  # depth over which indentation decays to zero
@@ -66,7 +66,7 @@ class TissueParams:
     @property
     def clump_probability(self) -> float:
         """Chance that one floc cell holds a floc; more pulp, more flocs."""
-        return float(np.clip(0.012 * self.pulp_g_per_l, 0.0, 0.2))
+        return float(np.clip(0.02 * self.pulp_g_per_l, 0.0, 0.3))
 
 
 @dataclass(frozen=True)

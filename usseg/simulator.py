@@ -298,7 +298,7 @@ def _render_kernel(
                     px = (cx + 0.25 + 0.5 * fx) * clump_cell - qx
                     py = (cy + 0.25 + 0.5 * fy) * clump_cell - qy
                     pz = (cz + 0.25 + 0.5 * fz) * clump_cell - qz
-                    if px * px + py * py + pz * pz < (0.3 * clump_cell) ** 2 and amp > 0.5:
+                    if px * px + py * py + pz * pz < (0.4 * clump_cell) ** 2 and amp > 0.5:
                         amp *= clump_gain
             # frozen complex scatterer field, summed over the elevation slice
             sre = 0.0
@@ -323,6 +323,8 @@ def _render_kernel(
                 sim *= 1.7320508
             else:
                 sre = 1.0
+            if zpd < 1.2:  # lens / coupling-gel ring-down: bright near-field band
+                amp *= 1.0 + 3.0 * math.exp(-zpd / 0.4)
             out_re[v, u] = amp * sre + spec
             out_im[v, u] = amp * sim
             out_alpha[v, u] = alpha
@@ -597,11 +599,12 @@ class Simulator:
         if fx.attenuation:
             alpha = out_alpha if fx.enhancement else np.where(out_inside > 0, tis.attenuation_db_cm_mhz, 0.0).astype(np.float32)
             path_db = 2.0 * f * np.cumsum(alpha, axis=0) * (dz / 10.0)
-            att_db = -path_db
+            # the transmit beam is ~1-2 mm wide at depth: enhancement edges are soft
+            att_db = -cv2.GaussianBlur(path_db.astype(np.float32), (0, 0), sigmaX=0.8 / dx, sigmaY=0.1)
         else:
             att_db = np.zeros((H, W), np.float32)
         if fx.shadowing:
-            att_db = att_db - 2.0 * np.cumsum(out_loss, axis=0)
+            att_db = att_db - cv2.GaussianBlur(2.0 * np.cumsum(out_loss, axis=0), (0, 0), sigmaX=0.3 / dx, sigmaY=0.1)
         if fx.focal_gain:
             dof = 7.0 * (SPEED_OF_SOUND_M_S / (f * 1e3)) * 2.0 ** 2 + 4.0
             gain_db += (3.0 * np.exp(-(((z_rows - settings.focus_mm) / dof) ** 2)))[:, None].astype(np.float32)
