@@ -50,6 +50,15 @@ def test_video_crop_markers_and_times(tmp_path):
     assert img[23 - y0, 63 - x0] < 200  # the white marker was inpainted away
 
 
+def test_unreadable_video_is_a_clear_error(tmp_path, capsys):
+    bad = tmp_path / "broken.mp4"
+    bad.write_bytes(b"\x00\x00\x00\x18ftypmp42" + bytes(200))
+    assert cli(["import-video", str(bad), "--out", str(tmp_path / "ds")]) == 2
+    err = capsys.readouterr().err
+    assert "broken.mp4" in err and ("cannot open" in err or "no frame could be decoded" in err)
+    assert not (tmp_path / "ds").exists()
+
+
 def _write(p, img):
     p.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(p), img)
