@@ -88,6 +88,7 @@ def main() -> int:
             shutil.rmtree(out, ignore_errors=True)
             t = time.perf_counter()
             n = write_bag(bag, seconds, (h, w), args.fps)
+            os.sync()  # the bag is "old" in real use: do not bill the import for flushing it
             t_write = time.perf_counter() - t
             r = import_child(bag, out)
             res = {"size": f"{w}x{h}", "bag_seconds": seconds, "frames": n, "bag_mb": round(bag.stat().st_size / 2**20, 1),
