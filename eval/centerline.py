@@ -53,7 +53,7 @@ class CenterlineParams:
     max_iter: int = 40  # SLSQP iterations per step
     points_per_cloud: int = 48  # boundary points kept per image (even subsample)
     min_points: int = 8  # fewer boundary points than this: the cloud is ignored
-    min_spread_mm: float = 0.3  # centroid spread below this: "probe paused" (degenerate)
+    min_spread_mm: float = 1.5  # centroid baseline below this: axis unobservable ("probe paused"), keep n_v
     max_tilt_deg: float = 80.0  # bound on the per-image change of direction
 
     def validate(self) -> "CenterlineParams":

@@ -35,6 +35,7 @@ ERROR_KEYS = {  # metrics.json key -> SweepResult attribute
     "e_or_com_deg": "e_or_com_deg",
     "e_ce_mm": "e_ce_mm",
     "e_ra_mm": "e_ra_mm",
+    "e_ra_deformed_mm": "e_ra_deformed_mm",
 }
 TIME_KEYS = {"t_or_s": ("e_or_rea_deg", "or_threshold_deg"), "t_ce_s": ("e_ce_mm", "ce_threshold_mm"),
              "t_ra_s": ("e_ra_mm", "ra_threshold_mm")}

@@ -79,7 +79,8 @@ class SweepResult:
     e_or_com_deg: np.ndarray
     e_ce_mm: np.ndarray  # true target centroid vs image centre (signed)
     e_ce_seg_mm: np.ndarray  # segmented centroid vs image centre (what the loop sees)
-    e_ra_mm: np.ndarray  # estimated minus true radius (signed)
+    e_ra_mm: np.ndarray  # estimated minus true (undeformed) radius (signed), as the paper scores it
+    e_ra_deformed_mm: np.ndarray  # estimated minus the compressed lumen's equivalent radius in the image
     radius_est_mm: np.ndarray
     radius_true_mm: np.ndarray
     force_n: np.ndarray
@@ -291,11 +292,13 @@ class _Log:
         self.t_end = 0.0
 
     def result(self, spec, status, reason, wall_s):
-        keys = ["t", "e_or_rea", "e_or_com", "e_ce", "e_ce_seg", "e_ra", "r_est", "r_true", "force", "lost", "degenerate"]
+        keys = ["t", "e_or_rea", "e_or_com", "e_ce", "e_ce_seg", "e_ra", "e_ra_def", "r_est", "r_true", "force", "lost",
+                "degenerate"]
         arr = {k: np.array([r[k] for r in self.rows], dtype=float) if self.rows else np.zeros(0) for k in keys}
         return SweepResult(
             spec=_spec_dict(spec), status=status, stop_reason=reason, t_s=arr["t"], e_or_rea_deg=arr["e_or_rea"],
             e_or_com_deg=arr["e_or_com"], e_ce_mm=arr["e_ce"], e_ce_seg_mm=arr["e_ce_seg"], e_ra_mm=arr["e_ra"],
+            e_ra_deformed_mm=arr["e_ra_def"],
             radius_est_mm=arr["r_est"], radius_true_mm=arr["r_true"], force_n=arr["force"],
             lost=arr["lost"].astype(bool), degenerate=arr["degenerate"].astype(bool),
             timing_ms={k: np.array(v) for k, v in self.timing.items()}, travelled_mm=float(self.travelled),
@@ -394,13 +397,17 @@ def _loop(spec, phantom, simulator, segmenter, sc, pilot, T_base_phantom, settin
             lost_now = (not frame.mask.any()) or (not last_tracked)
             lost_true_s = lost_true_s + 1.0 / IMAGE_RATE_HZ if lost_now else 0.0
             y_probe = T_meas[:3, 1]
+            e_rea = angle_between_lines_deg(y_probe, R_bp @ gt["tangent"])
+            # equivalent radius of the (compressed) lumen: oblique cut area = pi r^2 / cos(theta)
+            r_def = np.sqrt(gt["area_mm2"] * np.cos(np.radians(e_rea)) / np.pi) if gt["area_mm2"] > 0 else np.nan
             log.rows.append({
                 "t": tt,
-                "e_or_rea": angle_between_lines_deg(y_probe, R_bp @ gt["tangent"]),
+                "e_or_rea": e_rea,
                 "e_or_com": angle_between_lines_deg(fit.direction, R_bp @ gt["tangent"]) if fit is not None else np.nan,
                 "e_ce": gt["e_ce"],
                 "e_ce_seg": (last_seg_u - u_mid) * geom.spacing_x_mm,
                 "e_ra": (fit.radius_mm - gt["radius"]) if fit is not None else np.nan,
+                "e_ra_def": (fit.radius_mm - r_def) if fit is not None else np.nan,
                 "r_est": fit.radius_mm if fit is not None else np.nan,
                 "r_true": gt["radius"],
                 "force": sc.contact_force_n(),
@@ -473,4 +480,5 @@ def _ground_truth(frame, T_pp, vessel, geom, u_mid) -> dict:
         q = T_pp[:3, 3] + T_pp[:3, 2] * 20.0
         e_ce = np.nan
     _, s, r, tangent = vessel.closest(q[None])
-    return {"tangent": tangent[0], "radius": float(r[0]), "s": float(s[0]), "e_ce": e_ce}
+    area = float(m.sum()) * geom.spacing_x_mm * geom.spacing_z_mm
+    return {"tangent": tangent[0], "radius": float(r[0]), "s": float(s[0]), "e_ce": e_ce, "area_mm2": area}
