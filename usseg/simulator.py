@@ -48,8 +48,9 @@ from .settings import AcquisitionSettings
 REFERENCE_DB = 30.0  # white point: 20log10 of the envelope that maps to grey 255 at gain 0 (tissue ~32 dB below)
 SPEED_OF_SOUND_M_S = 1540.0
 LATTICE_MM = 0.12  # scatterer cell size (below the pixel size)
-ELEVATION_STEP_MM = 0.3
-N_ELEVATION = 5
+ELEVATION_STEP_MM = 0.2  # spacing of the world-anchored elevation samples
+N_ELEVATION = 7
+N_FRAC = 16  # fractional-position bins of the elevation weight table
 MAX_VESSELS = 8
 
 
@@ -199,7 +200,7 @@ def _render_kernel(
     refl_c, refl_r, refl_R,
     surf_kind, surf_radius, bottom_z, half_x, half_y,
     echo_lowfreq, lumen_echo, seed, lattice, clump_cell, clump_p, clump_gain,
-    elev_off, elev_w, speckle_on, specular_on, shadow_on, texture_on, enh_on,
+    el_step, elev_w, speckle_on, specular_on, shadow_on, texture_on, enh_on,
     alpha_tissue,
     out_re, out_im, out_alpha, out_loss, out_rho, out_inside,
 ):
@@ -212,7 +213,8 @@ def _render_kernel(
     vz[2] = R[2, 2]
     inv_lat = 1.0 / lattice
     inv_clump = 1.0 / clump_cell
-    n_el = elev_off.shape[1]
+    n_el = elev_w.shape[2]
+    inv_el = 1.0 / el_step
     for v in prange(H):
         zpd = z0 + v * dz  # deformed probe-frame depth
         for u in range(W):
@@ -304,13 +306,26 @@ def _render_kernel(
             sre = 0.0
             sim = 0.0
             if speckle_on:
+                # elevation samples at world-anchored positions along y_p: moving the
+                # probe out of plane re-weights the same scatterers (slice profile)
+                se = qx * ex + qy * ey + qz * ez
+                base = math.floor(se * inv_el)
+                frac = se * inv_el - base
+                b = int(frac * N_FRAC)
+                if b >= N_FRAC:
+                    b = N_FRAC - 1
                 for j in range(n_el):
-                    oj = elev_off[v, j]
-                    wj = elev_w[v, j]
+                    if n_el == 1:
+                        oj = 0.0
+                        wj = 1.0
+                    else:
+                        oj = (j - (n_el - 1) // 2 - frac) * el_step
+                        wj = elev_w[v, b, j]
                     h = _hash3(
-                        np.int64(math.floor((qx + oj * ex) * inv_lat)),
-                        np.int64(math.floor((qy + oj * ey) * inv_lat)),
-                        np.int64(math.floor((qz + oj * ez) * inv_lat)),
+                        # half-cell offset: sample positions (multiples of el_step) never sit on a cell edge
+                        np.int64(math.floor((qx + oj * ex) * inv_lat + 0.5)),
+                        np.int64(math.floor((qy + oj * ey) * inv_lat + 0.5)),
+                        np.int64(math.floor((qz + oj * ez) * inv_lat + 0.5)),
                         seed,
                     )
                     u1 = (h & np.uint64(0xFFFF)) / 65536.0
@@ -484,20 +499,23 @@ class Simulator:
             vbox[k] = (max(u0, 0), min(u1, geom.width_px - 1), max(v0, 0), min(v1, geom.height_px - 1))
         return n_v, flat, widen, wall_ratio, wall_echo, wall_refl, vbox
 
-    def _elevation_profile(self, z_mm: np.ndarray, settings: AcquisitionSettings):
-        """Offsets and weights of the elevation samples per row (unit energy)."""
+    def _elevation_profile(self, z_mm: np.ndarray, settings: AcquisitionSettings) -> np.ndarray:
+        """Elevation weights [row, fractional bin, sample], unit energy per pixel.
+
+        The slice profile is Gaussian with a -6 dB thickness of ~0.8 mm at the
+        elevation lens focus (18 mm) that widens away from it.
+        """
         if not self.effects.elevation:
-            off = np.zeros((len(z_mm), 1))
-            return off, np.ones((len(z_mm), 1))
+            return np.ones((len(z_mm), N_FRAC, 1))
         lam = SPEED_OF_SOUND_M_S / (settings.frequency_mhz * 1e3)  # mm
-        # elevation lens focus ~18 mm; -6 dB slice ~0.8 mm there, wider elsewhere
         fwhm = 0.8 * (lam / 0.203) ** 0.5 * np.sqrt(1.0 + ((z_mm - 18.0) / 12.0) ** 2)
         sig = fwhm / 2.355
-        off = (np.arange(N_ELEVATION) - (N_ELEVATION - 1) / 2) * ELEVATION_STEP_MM
-        off = np.broadcast_to(off, (len(z_mm), N_ELEVATION)).copy()
-        w = np.exp(-0.5 * (off / sig[:, None]) ** 2)
-        w /= np.sqrt(np.sum(w * w, axis=1, keepdims=True))
-        return off, w
+        frac = (np.arange(N_FRAC) + 0.5) / N_FRAC
+        off = (np.arange(N_ELEVATION) - (N_ELEVATION - 1) // 2)[None, :] - frac[:, None]  # [bin, j] in steps
+        off = off * ELEVATION_STEP_MM
+        w = np.exp(-0.5 * (off[None] / sig[:, None, None]) ** 2)
+        w /= np.sqrt(np.sum(w * w, axis=2, keepdims=True))
+        return np.ascontiguousarray(w)
 
     # -- main entry -----------------------------------------------------------------
     def render(
@@ -535,7 +553,7 @@ class Simulator:
         n_v, flat, widen, wall_ratio, wall_echo, wall_refl, vbox = self._vessel_params(T, mean_indent, geom)
 
         z_rows = z0 + np.arange(H) * dz
-        elev_off, elev_w = self._elevation_profile(z_rows, settings)
+        elev_w = self._elevation_profile(z_rows, settings)
         # slowly varying echogenicity (pulp density), on a coarse grid then resized
         if fx.texture:
             echo_lf = self._lowfreq_echo(R, t, geom)
@@ -559,7 +577,7 @@ class Simulator:
             surf_kind, surf_radius, self.phantom.bottom_mm, self.phantom.half_size_mm[0], self.phantom.half_size_mm[1],
             echo_lf, tis.lumen_echogenicity, np.int64(self.phantom.seed), LATTICE_MM, tis.clump_size_mm,
             tis.clump_probability, tis.clump_gain,
-            elev_off, elev_w, fx.speckle, fx.specular, fx.shadowing, fx.texture, fx.enhancement,
+            ELEVATION_STEP_MM, elev_w, fx.speckle, fx.specular, fx.shadowing, fx.texture, fx.enhancement,
             tis.attenuation_db_cm_mhz,
             out_re, out_im, out_alpha, out_loss, out_rho, out_inside,
         )
@@ -613,7 +631,7 @@ class Simulator:
         im = im * amp
         if fx.noise:
             rng = np.random.default_rng((self.phantom.seed * 1_000_003 + noise_seed) & 0xFFFFFFFF)
-            noise_amp = 10 ** (-60.0 / 20.0)
+            noise_amp = 10 ** (-70.0 / 20.0)
             re = re + rng.standard_normal((H, W), np.float32) * noise_amp
             im = im + rng.standard_normal((H, W), np.float32) * noise_amp
         tgc = settings.tgc_slope_db_per_cm
