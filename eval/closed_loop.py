@@ -68,6 +68,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--record-image-every", type=int, default=5, help="write every K-th image and mask to the MCAP")
     p.add_argument("--normal-source", choices=("given", "contacts"), default="given",
                    help="surface normal: given (known flat phantom) or estimated from three touched contact points")
+    p.add_argument("--renderer", choices=("bmode", "geometric"), default=None,
+                   help="bmode: the B-mode simulator (default); geometric: lumen masks only, ~10x faster "
+                        "(oracle only; default for --protocol simulation)")
     p.add_argument("--no-compression", action="store_true", help="render without tissue compression")
     p.add_argument("--out", required=True, help="report folder (metrics.json, plots, mcap/)")
     p.set_defaults(func=run)
@@ -106,6 +109,9 @@ def run(args) -> int:
     robot = args.robot or ("mujoco" if _mujoco_available() else "kinematic")
     if robot == "mujoco" and not _mujoco_available():
         raise UsageError("--robot mujoco: eval.robot.ImpedanceScanner is not available; use --robot kinematic")
+    renderer = args.renderer or ("geometric" if args.protocol == "simulation" and not args.model else "bmode")
+    if renderer == "geometric" and args.model:
+        raise UsageError("--renderer geometric has no B-mode images for a model; use it with --oracle")
     segmenter = "oracle"
     if args.model:
         from usseg.inference import SegmentationModel
@@ -117,7 +123,7 @@ def run(args) -> int:
     base = SweepSpec(robot=robot, segmenter=segmenter, scenario=args.scenario, radius_mm=radius,
                      depth_mm=args.depth_mm, length_mm=length, lost_timeout_s=args.lost_timeout_s, seed=args.seed,
                      record_image_every=args.record_image_every, desired_force_n=args.force_n,
-                     normal_source=args.normal_source,
+                     normal_source=args.normal_source, renderer=renderer,
                      centerline=replace(CenterlineParams(), ring_size=args.ring_size),
                      compression=not args.no_compression and args.protocol != "simulation")
     base = replace(base, **scenario_overrides(args.scenario))
@@ -147,7 +153,7 @@ def run(args) -> int:
     config = {"protocol": args.protocol, "scenario": args.scenario, "robot": robot, "segmenter": segmenter,
               "radius_mm": base.radius_mm, "length_mm": length, "latency_ms": base.latency_ms,
               "drop_rate": base.drop_rate, "workers": args.workers, "seed": args.seed, "wall_s": wall,
-              "ring_size": args.ring_size, "desired_force_n": args.force_n, "compression": base.compression}
+              "ring_size": args.ring_size, "renderer": renderer, "desired_force_n": args.force_n, "compression": base.compression}
     m = write_report(out, robot_res, op_res, MetricParams(steady_start_s=args.steady_start_s), config)
     _print_summary(m, out)
     return 0 if m.get("n_error", 0) == 0 else 1

@@ -198,19 +198,17 @@ _WORKER_CACHE: dict = {}
 
 def _run_one(spec):
     """Worker entry: one sweep (simulator and model cached per process)."""
-    from .scan_loop import ModelSegmenter, OracleSegmenter, run_sweep
+    from .scan_loop import ModelSegmenter, OracleSegmenter, make_renderer, run_sweep
 
     key = (spec.scenario, spec.radius_mm, spec.depth_mm, spec.seed, spec.start_arclength_mm, spec.length_mm,
-           spec.compression)
+           spec.compression, spec.renderer)
     try:
         if key not in _WORKER_CACHE:
-            from usseg.simulator import Effects, Simulator
-
             ph = build_phantom(spec.scenario, spec.radius_mm, spec.depth_mm, seed=spec.seed,
                                start_mm=spec.start_arclength_mm, length_mm=spec.length_mm)  # speckle differs per sweep
             for k in [k for k in _WORKER_CACHE if k[0] != "seg"]:
                 del _WORKER_CACHE[k]
-            _WORKER_CACHE[key] = (ph, Simulator(ph, Effects(compression=spec.compression)))
+            _WORKER_CACHE[key] = (ph, make_renderer(spec, ph))
         ph, sim = _WORKER_CACHE[key]
         skey = ("seg", spec.segmenter)
         if skey not in _WORKER_CACHE:

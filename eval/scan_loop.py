@@ -59,6 +59,7 @@ class SweepSpec:
     record_path: str = ""  # MCAP file to write ("" = none)
     record_image_every: int = 5
     compression: bool = True  # tissue/vessel compression in the renderer
+    renderer: str = "bmode"  # "bmode" (usseg.simulator) | "geometric" (masks only, eval.mask_renderer)
     speed_mm_s: float = 10.0
     centerline: CenterlineParams = field(default_factory=CenterlineParams)
     planner: PlannerParams = field(default_factory=PlannerParams)
@@ -108,6 +109,17 @@ def start_pose_phantom(phantom, spec: SweepSpec) -> np.ndarray:
     R = axis_angle_matrix(R[:, 2], np.radians(spec.initial_error_deg)) @ R
     R = axis_angle_matrix(R[:, 0], np.radians(spec.initial_tilt_deg)) @ R
     return make_transform(R, p)
+
+
+def make_renderer(spec: SweepSpec, phantom):
+    """B-mode simulator (images + masks) or the geometric mask renderer (oracle runs only)."""
+    if spec.renderer == "geometric":
+        from .mask_renderer import MaskRenderer
+
+        return MaskRenderer(phantom)
+    from usseg.simulator import Effects, Simulator
+
+    return Simulator(phantom, Effects(compression=spec.compression))
 
 
 def make_scanner(spec: SweepSpec, phantom, T_base_phantom: np.ndarray):
@@ -222,9 +234,7 @@ def run_sweep(spec: SweepSpec, phantom=None, segmenter=None, simulator=None) -> 
             phantom = build_phantom(spec.scenario, spec.radius_mm, spec.depth_mm, seed=spec.seed,
                                     start_mm=spec.start_arclength_mm, length_mm=spec.length_mm)
         if simulator is None:
-            from usseg.simulator import Effects, Simulator
-
-            simulator = Simulator(phantom, Effects(compression=spec.compression))
+            simulator = make_renderer(spec, phantom)
         if segmenter is None:
             segmenter = OracleSegmenter() if spec.segmenter == "oracle" else ModelSegmenter(spec.segmenter)
         T_base_phantom = make_transform(np.eye(3), (600.0, 0.0, 100.0))
