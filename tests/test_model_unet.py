@@ -27,7 +27,7 @@ def test_paper_preset_is_classic_unet():
 
 def test_realtime_is_much_cheaper():
     rt, paper = UNet(preset_config("realtime")), UNet(preset_config("paper"))
-    assert count_flops(rt) * 50 < count_flops(paper)
+    assert count_flops(rt, (64, 64)) * 50 < count_flops(paper, (64, 64))
 
 
 def test_overrides_and_errors():

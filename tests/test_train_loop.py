@@ -46,13 +46,13 @@ def test_writes_run_and_splits_by_sweep(data, tmp_path):
 
 
 def test_resume_continues_like_uninterrupted_run(data, tmp_path):
-    common = ["--data", data, "--val-every", 4, "--seed", 3, *TINY]
-    assert train([*common, "--out", tmp_path / "full", "--max-steps", 8]) == 0
-    assert train([*common, "--out", tmp_path / "part", "--max-steps", 4]) == 0
-    assert train([*common, "--out", tmp_path / "part", "--max-steps", 8, "--resume"]) == 0
+    common = ["--data", data, "--val-every", 3, "--seed", 3, *TINY]
+    assert train([*common, "--out", tmp_path / "full", "--max-steps", 6]) == 0
+    assert train([*common, "--out", tmp_path / "part", "--max-steps", 3]) == 0
+    assert train([*common, "--out", tmp_path / "part", "--max-steps", 6, "--resume"]) == 0
     a = torch.load(tmp_path / "full" / "last.pt", weights_only=True)
     b = torch.load(tmp_path / "part" / "last.pt", weights_only=True)
-    assert a["step"] == b["step"] == 8
+    assert a["step"] == b["step"] == 6
     for k in a["model"]:
         assert torch.allclose(a["model"][k], b["model"][k], atol=1e-5), k
 

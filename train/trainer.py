@@ -351,7 +351,6 @@ class Trainer:
                 save_checkpoint(self.out / "best.pt", ckpt)
             self.log(f"step {state['step']:6d} epoch {state['epoch']:3d} {state['wall_s']:7.1f}s lr {lr:.1e} "
                      f"train {train_loss:.4f} val {val_loss:.4f} dice {val_dice:.4f}{' *' if improved else ''}")
-            plot_run(self.out)
 
         per_epoch = len(train_ds) // (cfg.batch_size * di.world) if di.world > 1 else -(-len(train_ds) // cfg.batch_size)
         if per_epoch == 0:
