@@ -133,11 +133,17 @@ class CenterlineFit:
     spread_mm: float = 0.0
 
 
+def _cross3(a, b) -> np.ndarray:
+    """Cross product of two 3-vectors (np.cross costs ~40 us per call here)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _basis(e3: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     e3 = normalize(e3)
     helper = np.array([1.0, 0.0, 0.0]) if abs(e3[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = normalize(np.cross(e3, helper))
-    e2 = np.cross(e3, e1)
+    e1 = _cross3(e3, helper)
+    e1 = e1 / np.sqrt(e1 @ e1)
+    e2 = _cross3(e3, e1)
     return e1, e2, e3
 
 
@@ -217,7 +223,7 @@ def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
             # tick: direction, radius fixed. Re-base on the current n so (a, b) start at 0
             # while the stabilisation term still measures the angle to n_prev.
             res = minimize(
-                _direction_obj_rebased, np.zeros(2), args=(W, r, basis, n, p.lambda1), jac=True,
+                _direction_obj_rebased, np.zeros(2), args=(W, r, basis, _basis(n), p.lambda1), jac=True,
                 method="SLSQP", bounds=[(-tmax, tmax)] * 2, options={"maxiter": p.max_iter, "ftol": 1e-10},
             )
             evals += int(res.nfev)
@@ -243,9 +249,9 @@ def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
     )
 
 
-def _direction_obj_rebased(x, W, r, basis_prev, n_cur, lambda1):
-    """Direction objective around the current estimate n_cur, stabilised towards basis_prev[2]."""
-    e1, e2, _ = _basis(n_cur)
+def _direction_obj_rebased(x, W, r, basis_prev, basis_cur, lambda1):
+    """Direction objective around the current estimate basis_cur[2], stabilised towards basis_prev[2]."""
+    e1, e2, n_cur = basis_cur
     n = n_cur + x[0] * e1 + x[1] * e2
     # express n in the frame of the previous solution: n ~ e3' + a' e1' + b' e2'
     p1, p2, p3 = basis_prev

@@ -25,7 +25,7 @@ def test_analytic_gradients_match_finite_differences():
     P = np.concatenate(clouds)
     W = P - P.mean(0)
     basis = _basis([0.2, 1.0, 0.0])
-    n_cur = normalize([0.35, 1.0, 0.1])
+    n_cur = _basis(normalize([0.35, 1.0, 0.1]))
     x = np.array([0.04, -0.03])
     f, g = _direction_obj_rebased(x, W, 5.5, basis, n_cur, 1.0)
     h = 1e-6
