@@ -45,7 +45,7 @@ class ClassicalParams:
     """Knobs of the seeded ray-casting ellipse tracker (pixels refer to the dataset frames)."""
 
     n_rays: int = 64
-    smooth_sigma_px: float = 1.0
+    smooth_sigma_px: float = 1.0  # at 256 px wide frames; scaled with the frame width
     edge_fraction: float = 0.3  # edge where intensity rises this far from lumen level to wall max
     min_contrast: float = 12.0  # grey levels between lumen and wall for a ray to count
     max_radius_factor: float = 1.8  # rays reach this many expected radii
@@ -101,7 +101,8 @@ class ClassicalTracker:
         self.p = params
 
     def smooth(self, img: np.ndarray) -> np.ndarray:
-        return cv2.GaussianBlur(img.astype(np.float32), (0, 0), self.p.smooth_sigma_px)
+        sigma = self.p.smooth_sigma_px * max(img.shape[1], 64) / 256.0
+        return cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigma)
 
     def fit_at(self, sm: np.ndarray, seed_uv, radius_px: float) -> tuple[Ellipse | None, float]:
         """One ray-casting ellipse fit around ``seed_uv``, rays out to ``max_radius_factor * radius_px``.
