@@ -57,6 +57,7 @@ class BagReader:
         self.path = Path(path)
         self.salvage = salvage
         self.damage: str | None = None
+        self.damaged: list[str] = []
         if not self.path.is_file():
             raise UsageError(f"{self.path}: no such bag file")
         errors = _mcap_errors()
@@ -95,11 +96,47 @@ class BagReader:
                              "`ros2 bag convert` or `mcap convert`")
 
     def iter_raw(self, topics):
-        """(schema, channel, message) in log-time order (file order when salvaging)."""
+        """(schema, channel, message) in log-time order (file order when the bag has no index).
+
+        Indexed bags are read chunk by chunk with CRC checks, so a damaged chunk is detected;
+        with ``salvage`` it is skipped (and listed) and reading goes on.
+        """
+        if self.summary is None or not self.summary.chunk_indexes:
+            yield from self._iter_unindexed(topics)
+            return
+        from mcap.data_stream import ReadDataStream
+        from mcap.reader import _chunks_matching_topics
+        from mcap.records import Chunk, Message
+        from mcap.stream_reader import breakup_chunk
+
+        errors = _mcap_errors() + (Exception,)
+        summary = self.summary
+        ids = {cid for cid, ch in summary.channels.items() if topics is None or ch.topic in topics}
+        chunks = sorted(_chunks_matching_topics(summary, topics, None, None),
+                        key=lambda c: (c.message_start_time, c.chunk_start_offset))
+        with open(self.path, "rb") as f:
+            for ci in chunks:
+                try:
+                    f.seek(ci.chunk_start_offset + 1 + 8)
+                    chunk = Chunk.read(ReadDataStream(f))
+                    recs = [r for r in breakup_chunk(chunk, validate_crc=True)
+                            if isinstance(r, Message) and r.channel_id in ids]
+                except errors as e:
+                    where = f"chunk at byte {ci.chunk_start_offset} ({type(e).__name__}: {e})"
+                    if not self.salvage:
+                        raise UsageError(f"{self.path}: corrupt MCAP data in {where}; re-run with --salvage to "
+                                         "import the rest without it") from e
+                    self.damaged.append(where)
+                    continue
+                recs.sort(key=lambda r: r.log_time)
+                for r in recs:
+                    ch = summary.channels[r.channel_id]
+                    yield summary.schemas.get(ch.schema_id), ch, r
+
+    def _iter_unindexed(self, topics):
         errors = _mcap_errors()
         with open(self.path, "rb") as f:
-            reader = self._Seeking(f) if self.summary is not None else self._NonSeeking(f)
-            it = reader.iter_messages(topics=topics, log_time_order=self.summary is not None)
+            it = self._NonSeeking(f, validate_crcs=True).iter_messages(topics=topics, log_time_order=False)
             while True:
                 try:
                     item = next(it)
@@ -319,6 +356,8 @@ def run(args) -> int:
             emit(*p)
         if bag.damage:
             ds.report.skip(str(bag.path), f"salvaged: {bag.damage}")
+        for where in dict.fromkeys(bag.damaged):
+            ds.report.skip(str(bag.path), f"salvaged: skipped damaged {where}")
         report = ds.commit()
     n_flag = sum(1 for r in ds.rows if not r["pose_ok"])
     report.print(args.out)

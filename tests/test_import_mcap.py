@@ -136,3 +136,22 @@ def test_not_mcap_no_image_topic_unknown_encoding(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "yuv422" in err and "mono8" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_corrupt_chunk_in_the_middle_is_detected_and_salvage_skips_only_it(tmp_path, capsys):
+    bag = tmp_path / "c.mcap"
+    write_sweep_bag(bag, 40, chunk_size=4096)
+    data = bytearray(bag.read_bytes())
+    mid = len(data) // 2
+    for i in range(mid, mid + 300):
+        data[i] ^= 0x5A
+    bag.write_bytes(bytes(data))
+    out = tmp_path / "ds"
+    assert cli(["import-mcap", str(bag), "--out", str(out)]) == 2
+    assert "corrupt MCAP data in chunk at byte" in capsys.readouterr().err and not out.exists()
+    assert cli(["import-mcap", str(bag), "--out", str(out), "--salvage"]) == 0
+    r = rows(out)
+    assert 30 <= len(r) < 40  # only the damaged chunk's frames are lost, later ones are kept
+    assert max(x["source"]["sequence"] for x in r) == 39
+    skipped = json.loads((out / "dataset.json").read_text())["skipped"]
+    assert any("damaged chunk" in s["reason"] for s in skipped)
