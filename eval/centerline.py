@@ -55,6 +55,11 @@ class CenterlineParams:
     min_points: int = 8  # fewer boundary points than this: the cloud is ignored
     min_spread_mm: float = 1.5  # centroid baseline below this: axis unobservable ("probe paused"), keep n_v
     max_tilt_deg: float = 80.0  # bound on the per-image change of direction
+    # Experimental, off: in the direction ("tick") step give every cloud its own radius
+    # (mean distance of its points, variable projection), meant for radius changes along
+    # the buffer. Measured on the aneurysm scenario it made the tilt worse (max e_or 57 vs
+    # 33 deg), so the default is Eq. 6 exactly (one r in both steps).
+    per_cloud_radius: bool = False
 
     def validate(self) -> "CenterlineParams":
         if self.ring_size < 1:
@@ -210,6 +215,7 @@ def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
     degenerate = spread < p.min_spread_mm
     basis = _basis(n_prev)
     n = basis[2].copy()
+    groups = np.repeat(np.arange(len(clouds)), [len(c) for c in clouds]) if p.per_cloud_radius else None
     if r_prev is None:
         d0, _, _ = _distances(W, n)
         r_prev = float(np.clip(d0.mean(), p.r_low_mm * 1.001, p.r_high_mm))
@@ -223,7 +229,7 @@ def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
             # tick: direction, radius fixed. Re-base on the current n so (a, b) start at 0
             # while the stabilisation term still measures the angle to n_prev.
             res = minimize(
-                _direction_obj_rebased, np.zeros(2), args=(W, r, basis, _basis(n), p.lambda1), jac=True,
+                _direction_obj_rebased, np.zeros(2), args=(W, r, basis, _basis(n), p.lambda1, groups), jac=True,
                 method="SLSQP", bounds=[(-tmax, tmax)] * 2, options={"maxiter": p.max_iter, "ftol": 1e-10},
             )
             evals += int(res.nfev)
@@ -249,7 +255,7 @@ def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
     )
 
 
-def _direction_obj_rebased(x, W, r, basis_prev, basis_cur, lambda1):
+def _direction_obj_rebased(x, W, r, basis_prev, basis_cur, lambda1, groups=None):
     """Direction objective around the current estimate basis_cur[2], stabilised towards basis_prev[2]."""
     e1, e2, n_cur = basis_cur
     n = n_cur + x[0] * e1 + x[1] * e2
@@ -261,6 +267,8 @@ def _direction_obj_rebased(x, W, r, basis_prev, basis_cur, lambda1):
     a, b = float(n @ p1) / c3, float(n @ p2) / c3
     # data part (scale-free in n) and stabilisation; gradient via the chain rule
     d, s, nn = _distances(W, n)
+    if groups is not None:  # per-cloud radius r_j = mean distance of cloud j (envelope theorem: same gradient)
+        r = (np.bincount(groups, weights=d) / np.bincount(groups))[groups]
     res = d - r
     N = len(W)
     f = 0.5 * float(res @ res) / N

@@ -382,7 +382,10 @@ def _loop(spec, phantom, simulator, segmenter, sc, pilot, T_base_phantom, settin
                 tb = time.perf_counter()
                 cloud = None
                 if centroid is not None and len(contour) >= 3:
-                    cloud = pixels_to_base_mm(contour, T_bf_acq, T_fp, geom)
+                    # points on the image border are the field of view's edge, not the vessel wall
+                    inner = ((contour[:, 0] > 0) & (contour[:, 0] < geom.width_px - 1)
+                             & (contour[:, 1] > 0) & (contour[:, 1] < geom.height_px - 1))
+                    cloud = pixels_to_base_mm(contour[inner], T_bf_acq, T_fp, geom)
                     prev_centroid = centroid
                     last_seen_t = t
                 pilot.observe(cloud, centroid, T_bf_acq, T_fp, geom, sc.probe_pose_mm())
