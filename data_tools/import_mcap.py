@@ -7,7 +7,8 @@ are found by message type unless given. Reading is streamed: poses (a few number
 per message) are read in a first pass, then images one at a time, so memory does
 not grow with the bag's length. Each frame gets the pose nearest in time; the gap
 is recorded and frames with no pose within ``--pose-tolerance-ms`` are flagged
-(``pose_ok: false``). A new sweep starts where time or pose jumps.
+(``pose_ok: false``). A new sweep starts where time or pose jumps. When the bag has a
+``geometry_msgs/msg/WrenchStamped`` topic, the nearest contact force is recorded too.
 """
 
 from __future__ import annotations
@@ -251,6 +252,17 @@ def _read_tf(bag: BagReader, probe_frame: str | None, base_frame: str | None, im
     return PoseTrack(ref.t, np.array(out), f"/tf {base} -> {probe_frame}")
 
 
+def _read_wrench(bag: BagReader, topic: str) -> PoseTrack:
+    """Contact force/torque over time (N, N m) as a track of (2, 3) arrays."""
+    cache: dict = {}
+    ts, Ws = [], []
+    for schema, _ch, msg in bag.iter_raw([topic]):
+        dec = _decoder(cache, schema)(msg.data)
+        ts.append(rm.stamp_ns(dec.header.stamp) or msg.log_time)
+        Ws.append([rm._xyz(dec.wrench.force), rm._xyz(dec.wrench.torque)])
+    return PoseTrack(np.array(ts, np.int64), np.array(Ws).reshape(-1, 2, 3), f"{topic} (WrenchStamped)")
+
+
 def _rotation_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     c = (np.trace(Ra[:3, :3].T @ Rb[:3, :3]) - 1.0) / 2.0
     return math.degrees(math.acos(max(-1.0, min(1.0, c))))
@@ -278,13 +290,19 @@ def run(args) -> int:
     if args.no_pose:
         pose_topic = None
     else:
-        pose_topic = _pick_topic(bag, args.pose_topic, rm.POSE_TYPES, "pose")
+        pose_topic = args.pose_topic or _pick_topic(bag, None, (rm.POSE_STAMPED,), "pose")
+        pose_topic = _pick_topic(bag, pose_topic, rm.POSE_TYPES, "pose")  # PoseStamped preferred over /tf
         if pose_topic is None:
             print(f"warning: {bag.path}: no pose topic (PoseStamped or /tf); frames get no pose")
         elif bag.topics[pose_topic] == rm.POSE_STAMPED:
             track = _read_pose_stamped(bag, pose_topic)
         else:
             track = _read_tf(bag, args.probe_frame, args.base_frame, image_frame)
+
+    wrench = None
+    wrench_topic = _pick_topic(bag, args.wrench_topic, (rm.WRENCH_STAMPED,), "wrench")
+    if wrench_topic is not None:
+        wrench = _read_wrench(bag, wrench_topic)
 
     recording = safe_name(args.recording or bag.path.stem)
     split = SweepSplit(args.max_gap_s, args.max_jump_mm, args.max_jump_deg)
@@ -318,11 +336,17 @@ def run(args) -> int:
             if pose_ok:
                 state["prev_T"] = T
             ci, _ = cropper(img)
+            if wrench is not None:
+                F, f_gap = wrench.nearest(t_ns)
+                force = {"force_n": np.round(F[0], 4).tolist(), "torque_nm": np.round(F[1], 5).tolist(),
+                         "force_gap_ms": round(f_gap, 3)} if f_gap <= args.pose_tolerance_ms else {"force_n": None}
+            else:
+                force = {}
             row = {"recording": recording, "sweep_id": f"{recording}_s{state['sweep']:02d}", "frame_index": i,
                    "subject": args.subject, "t_s": round((t_ns - state["t0"]) / 1e9, 6), "stamp_ns": int(t_ns),
                    "sweep_break": reason,
                    "T_base_probe_mm": None if T is None or not pose_ok else np.round(T, 6).tolist(),
-                   "pose_gap_ms": None if gap_ms is None else round(gap_ms, 3), "pose_ok": bool(pose_ok),
+                   "pose_gap_ms": None if gap_ms is None else round(gap_ms, 3), "pose_ok": bool(pose_ok), **force,
                    "source": {"file": str(bag.path.resolve()), "topic": image_topic, "log_time_ns": int(log_ns),
                               "sequence": int(seq)}}
             ds.add(f"{recording}_{i:06d}", ci, None, row, cropper.box)
@@ -374,6 +398,7 @@ def add_parser(sub) -> None:
     p.add_argument("--image-topic", default=None, help="default: the Image/CompressedImage topic with most messages")
     p.add_argument("--pose-topic", default=None, help="PoseStamped topic or /tf (default: found by type)")
     p.add_argument("--no-pose", action="store_true", help="ignore poses")
+    p.add_argument("--wrench-topic", default=None, help="WrenchStamped contact force topic (default: found by type)")
     p.add_argument("--probe-frame", default=None, help="probe frame in /tf (default: the image's frame_id)")
     p.add_argument("--base-frame", default=None, help="base frame in /tf (default: the root above the probe)")
     p.add_argument("--pose-tolerance-ms", type=float, default=50.0, help="flag frames with no pose this close in time")

@@ -5,6 +5,7 @@ import importlib
 import json
 
 import numpy as np
+import pytest
 from mcap_ros2.writer import Writer
 
 from data_tools.synth_bag import lumen_centre, write_sweep_bag
@@ -56,7 +57,7 @@ def test_bag_to_nnunet(tmp_path):
     assert len(folds) == 1 and len(val) == 12 and (min(val) >= 12 or max(val) < 12)  # one whole sweep
 
 
-def test_pose_jump_starts_a_new_sweep(tmp_path):
+def test_pose_jump_starts_a_new_sweep_and_force_is_recorded(tmp_path):
     bag = tmp_path / "jump.mcap"
     t0, dt = 1_000_000_000, 20_000_000
     with open(bag, "wb") as f:
@@ -68,9 +69,15 @@ def test_pose_jump_starts_a_new_sweep(tmp_path):
             T[0, 3] = i * 0.2 + (40.0 if i >= 6 else 0.0)  # the probe is lifted and put down 40 mm away
             w.write_message("/img", S[rm.IMAGE], rm.image_msg(np.full((16, 16), 100, np.uint8), t), log_time=t)
             w.write_message("/pose", S[rm.POSE_STAMPED], rm.pose_stamped_msg(T, t), log_time=t)
+            w.write_message("/tf", S[rm.TF_MESSAGE], rm.tf_msg([rm.transform_stamped(np.eye(4), t, "base", "probe")]),
+                            log_time=t)  # PoseStamped wins over /tf
+            w.write_message("/ft", S[rm.WRENCH_STAMPED], rm.wrench_stamped_msg([0, 0, 5.0 + i], [0, 0, 0], t + 1000),
+                            log_time=t + 1000)
         w.finish()
     assert cli(["import-mcap", str(bag), "--out", str(tmp_path / "ds"), "--crop", "none", "--size", "native"]) == 0
     idx = open_dataset(tmp_path / "ds")
     sweeps = [idx.rows[x]["sweep_id"] for x in idx.names]
     assert sweeps == ["jump_s00"] * 6 + ["jump_s01"] * 4
     assert idx.rows["jump_000006"]["sweep_break"] == "pose jump"
+    assert idx.rows["jump_000003"]["force_n"] == [0.0, 0.0, 8.0]
+    assert idx.rows["jump_000003"]["T_base_probe_mm"][0][3] == pytest.approx(0.6)
