@@ -141,7 +141,10 @@ def _sheet(tiles: list[tuple[str, np.ndarray, list[str]]], cols: int = 8, tile: 
     return sheet
 
 
-def run_qa(root: Path, out: Path, th: QAThresholds = QAThresholds(), sheet_frames: int = 64) -> dict:
+def run_qa(root: Path, out: Path, th: QAThresholds = QAThresholds(), sheet_frames: int = 64,
+           max_cards: int = 600) -> dict:
+    """Compute flags and write the report; at most ``max_cards`` flagged frames get an overlay + card
+    (the rest are in qa.json), so an unlabelled 6000-frame import does not make a 6000-image page."""
     idx = open_dataset(root)
     if not idx.names:
         raise UsageError(f"{root}: dataset has no frames")
@@ -190,7 +193,8 @@ def run_qa(root: Path, out: Path, th: QAThresholds = QAThresholds(), sheet_frame
     bar.close()
 
     flagged = [n for n in idx.names if stats[n]["flags"]]
-    for n in flagged:
+    shown = flagged[:max_cards]
+    for n in shown:
         if n in readable:
             atomic_write_png(out / "frames" / f"{n}.png", _overlay(*load(n), size=256))
     sheets: dict[str, list[str]] = {}
@@ -232,7 +236,7 @@ def run_qa(root: Path, out: Path, th: QAThresholds = QAThresholds(), sheet_frame
             by_flag[f] = by_flag.get(f, 0) + 1
     report = {"dataset": str(Path(root).resolve()), "thresholds": asdict(th), "frames": len(idx.names),
               "flagged": len(flagged), "by_flag": by_flag, "recordings": per_rec,
-              "flagged_frames": flagged, "sheets": sheets, "per_frame": stats}
+              "flagged_frames": flagged, "shown_frames": shown, "sheets": sheets, "per_frame": stats}
     atomic_write_text(out / "qa.json", json.dumps(report, indent=1) + "\n")
     atomic_write_text(out / "index.html", _html(report, readable))
     return report
@@ -253,7 +257,7 @@ def _html(rep: dict, readable: set[str]) -> str:
         f"<td>{e(', '.join(f'{FLAG_TEXT[f]}: {c}' for f, c in sorted(v['by_flag'].items())))}</td></tr>"
         for k, v in rep["recordings"].items())
     cards = []
-    for n in rep["flagged_frames"]:
+    for n in rep["shown_frames"]:
         s = rep["per_frame"][n]
         detail = []
         if "area_ratio_vs_neighbours" in s:
@@ -291,6 +295,7 @@ img.sheet {{ max-width: 100%; display: block; margin-bottom: 8px; }}
 <th>area std</th><th>min</th><th>max</th><th>area mean mm²</th><th>flags</th></tr>{rows_rec}</table>
 <h2>Flagged frames</h2>
 <div class="cards" id="flagged">{''.join(cards) or '<p>No frame flagged.</p>'}</div>
+{f"<p>{len(rep['flagged_frames']) - len(rep['shown_frames'])} more flagged frames are listed in qa.json.</p>" if len(rep['flagged_frames']) > len(rep['shown_frames']) else ""}
 <h2>Contact sheets</h2>{sheets}
 <p id="render-check">images not checked</p>
 <script>
@@ -308,7 +313,7 @@ window.addEventListener('load', function () {{
 
 def run(args) -> int:
     th = QAThresholds(args.area_jump_ratio, args.centroid_jump_fraction, args.min_blob_px)
-    rep = run_qa(Path(args.dir), Path(args.out), th)
+    rep = run_qa(Path(args.dir), Path(args.out), th, max_cards=args.max_cards)
     print(f"{args.out}/index.html: {rep['flagged']} of {rep['frames']} frames flagged")
     for f, c in sorted(rep["by_flag"].items()):
         print(f"  {FLAG_TEXT[f]}: {c}")
@@ -324,4 +329,5 @@ def add_parser(sub) -> None:
     p.add_argument("--area-jump-ratio", type=float, default=d.area_jump_ratio)
     p.add_argument("--centroid-jump-fraction", type=float, default=d.centroid_jump_fraction)
     p.add_argument("--min-blob-px", type=int, default=d.min_blob_px)
+    p.add_argument("--max-cards", type=int, default=600, help="flagged frames shown with an image (all are in qa.json)")
     p.set_defaults(func=run)

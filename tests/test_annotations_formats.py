@@ -3,7 +3,6 @@
 import argparse
 import json
 import zipfile
-from pathlib import Path
 
 import cv2
 import numpy as np
