@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     print(f"one core     : {one * 1e3:6.2f} ms/frame  {1 / one:7.1f} frames/s")
     allt = time_frames(a.frames, cores)
     print(f"{cores} threads    : {allt * 1e3:6.2f} ms/frame  {1 / allt:7.1f} frames/s  (one simulator, numba threads)")
-    ctx = mp.get_context("fork")
+    ctx = mp.get_context("spawn")
     t = time.perf_counter()
     with ctx.Pool(cores) as pool:
         per = pool.map(_proc, [a.frames] * cores)

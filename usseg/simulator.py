@@ -37,9 +37,17 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
+import os
+
 import cv2
+import numba
 import numpy as np
 from numba import njit, prange
+
+# GNU OpenMP aborts a forked child that runs parallel code; the workqueue layer
+# is fork-safe, and usseg only launches parallel kernels from one thread.
+if os.environ.get("NUMBA_THREADING_LAYER") is None:
+    numba.config.THREADING_LAYER = "workqueue"
 
 from .geometry import ImageGeometry, invert_transform
 from .phantom import CylinderSurface, Phantom
@@ -137,65 +145,72 @@ def _hash3(ix, iy, iz, seed):
 
 
 @njit(inline="always")
-def _vessel_rho(qx, qy, qz, v, seg_a, seg_b, seg_r0, seg_r1, seg_v, seg_lo, seg_hi, vz, flat, widen):
-    """Normalised lumen radius rho (1 on the lumen boundary) of vessel v at q,
-    with the flattening of that vessel (elliptic, vertical axis along vz).
-    Also returns the local radius and the two ellipse components (for normals)."""
-    best = 1e30
-    best_r = 1.0
-    best_ov = 0.0
-    best_oh = 0.0
-    for s in range(seg_lo[v], seg_hi[v]):
-        ax = seg_a[s, 0]
-        ay = seg_a[s, 1]
-        az = seg_a[s, 2]
-        dx = seg_b[s, 0] - ax
-        dy = seg_b[s, 1] - ay
-        dz = seg_b[s, 2] - az
-        L2 = dx * dx + dy * dy + dz * dz
-        t = ((qx - ax) * dx + (qy - ay) * dy + (qz - az) * dz) / L2
-        if t < 0.0:
-            t = 0.0
-        elif t > 1.0:
-            t = 1.0
-        ox = qx - (ax + t * dx)
-        oy = qy - (ay + t * dy)
-        oz = qz - (az + t * dz)
-        r = seg_r0[s] + t * (seg_r1[s] - seg_r0[s])
-        # ellipse frame: n1 = vz projected perpendicular to the tangent
-        inv_l = 1.0 / math.sqrt(L2)
-        tx = dx * inv_l
-        ty = dy * inv_l
-        tz = dz * inv_l
-        c = vz[0] * tx + vz[1] * ty + vz[2] * tz
-        n1x = vz[0] - c * tx
-        n1y = vz[1] - c * ty
-        n1z = vz[2] - c * tz
-        nn = math.sqrt(n1x * n1x + n1y * n1y + n1z * n1z) + 1e-12
-        n1x /= nn
-        n1y /= nn
-        n1z /= nn
-        ov = ox * n1x + oy * n1y + oz * n1z
-        o2 = ox * ox + oy * oy + oz * oz
-        oh2 = o2 - ov * ov
-        if oh2 < 0.0:
-            oh2 = 0.0
-        a = r * (1.0 - flat[v])
-        b = r * (1.0 + widen[v])
-        rho = math.sqrt((ov / a) ** 2 + oh2 / (b * b))
-        if rho < best:
-            best = rho
-            best_r = r
-            best_ov = ov / (a * a)
-            best_oh = math.sqrt(oh2) / (b * b)
-    return best, best_r, best_ov, best_oh
+def _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen):
+    """Normalised elliptic radius of q about segment s of vessel v (1 on the lumen
+    boundary; vertical axis n1 = probe z made perpendicular to the tangent), the
+    local radius and the ellipse-gradient components (for wall normals)."""
+    ax = seg_a[s, 0]
+    ay = seg_a[s, 1]
+    az = seg_a[s, 2]
+    dx = seg_d[s, 0]
+    dy = seg_d[s, 1]
+    dz = seg_d[s, 2]
+    t = ((qx - ax) * dx + (qy - ay) * dy + (qz - az) * dz) * seg_il2[s]
+    if t < 0.0:
+        t = 0.0
+    elif t > 1.0:
+        t = 1.0
+    ox = qx - (ax + t * dx)
+    oy = qy - (ay + t * dy)
+    oz = qz - (az + t * dz)
+    r = seg_r0[s] + t * (seg_r1[s] - seg_r0[s])
+    ov = ox * seg_n1[s, 0] + oy * seg_n1[s, 1] + oz * seg_n1[s, 2]
+    oh2 = ox * ox + oy * oy + oz * oz - ov * ov
+    if oh2 < 0.0:
+        oh2 = 0.0
+    a = r * (1.0 - flat[v])
+    b = r * (1.0 + widen[v])
+    rho = math.sqrt((ov / a) ** 2 + oh2 / (b * b))
+    return rho, r, ov / (a * a), math.sqrt(oh2) / (b * b)
+
+
+@njit(inline="always")
+def _vessel_rho(qx, qy, qz, v, hint, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, seg_lo, seg_hi, flat, widen):
+    """Closest-segment rho of vessel v. With hint < 0 all near segments are
+    searched; otherwise the search walks along the polyline from ``hint`` while
+    it improves (neighbouring pixels share their closest segment)."""
+    lo = seg_lo[v]
+    hi = seg_hi[v]
+    if hi <= lo:
+        return 1e30, 1.0, 0.0, 0.0, -1
+    if hint < lo or hint >= hi:
+        best_s = lo
+        best = 1e30
+        for s in range(lo, hi):
+            rho, r, gv, gh = _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
+            if rho < best:
+                best = rho
+                best_s = s
+        rho, r, gv, gh = _seg_rho(qx, qy, qz, best_s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
+        return rho, r, gv, gh, best_s
+    s = hint
+    rho, r, gv, gh = _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
+    for step in (-1, 1):
+        while lo <= s + step < hi:
+            rho2, r2, gv2, gh2 = _seg_rho(qx, qy, qz, s + step, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
+            if rho2 < rho:
+                s += step
+                rho, r, gv, gh = rho2, r2, gv2, gh2
+            else:
+                break
+    return rho, r, gv, gh, s
 
 
 @njit(parallel=True, fastmath=True, cache=True)
 def _render_kernel(
     R, t, W, H, dx, dz, x0, z0,
     col_delta, comp_depth, comp_on,
-    seg_a, seg_b, seg_r0, seg_r1, seg_v, seg_lo, seg_hi, n_v,
+    seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, seg_lo, seg_hi, n_v,
     flat, widen, wall_ratio, wall_echo, wall_refl, vbox,
     refl_c, refl_r, refl_R,
     surf_kind, surf_radius, bottom_z, half_x, half_y,
@@ -217,6 +232,7 @@ def _render_kernel(
     inv_el = 1.0 / el_step
     for v in prange(H):
         zpd = z0 + v * dz  # deformed probe-frame depth
+        hints = np.full(MAX_VESSELS, -1, np.int64)
         for u in range(W):
             xp = x0 + u * dx
             delta = col_delta[u]
@@ -252,7 +268,8 @@ def _render_kernel(
                 if u < vbox[k, 0] or u > vbox[k, 1] or v < vbox[k, 2] or v > vbox[k, 3]:
                     out_rho[k, v, u] = 1e3
                     continue
-                rho, r, gv, gh = _vessel_rho(qx, qy, qz, k, seg_a, seg_b, seg_r0, seg_r1, seg_v, seg_lo, seg_hi, vz, flat, widen)
+                rho, r, gv, gh, hints[k] = _vessel_rho(qx, qy, qz, k, hints[k], seg_a, seg_d, seg_il2, seg_n1,
+                                                       seg_r0, seg_r1, seg_lo, seg_hi, flat, widen)
                 out_rho[k, v, u] = rho
                 rw = 1.0 + wall_ratio[k]
                 if rho < 1.0:
@@ -380,18 +397,15 @@ def _value_noise(px, py, pz, cell, seed):
 
 @njit(parallel=True, cache=True)
 def _supersample_mask(R, t, xs, zs, dx, dz, col_delta, comp_depth, comp_on, cand_v, cand_u,
-                      seg_a, seg_b, seg_r0, seg_r1, seg_v, seg_lo, seg_hi, k, flat, widen, n_sub):
+                      seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, seg_lo, seg_hi, k, flat, widen, n_sub):
     """Lumen fraction of candidate pixels from n_sub x n_sub sub-samples."""
-    vz = np.empty(3)
-    vz[0] = R[0, 2]
-    vz[1] = R[1, 2]
-    vz[2] = R[2, 2]
     out = np.zeros(cand_v.shape[0])
     for i in prange(cand_v.shape[0]):
         v = cand_v[i]
         u = cand_u[i]
         delta = col_delta[u]
         cnt = 0
+        hint = -1
         for a in range(n_sub):
             zpd = zs + (v - 0.5 + (a + 0.5) / n_sub) * dz
             if comp_on and delta > 0.0 and zpd < comp_depth - delta:
@@ -404,11 +418,40 @@ def _supersample_mask(R, t, xs, zs, dx, dz, col_delta, comp_depth, comp_on, cand
                 qx = R[0, 0] * xp + R[0, 2] * zu + t[0]
                 qy = R[1, 0] * xp + R[1, 2] * zu + t[1]
                 qz = R[2, 0] * xp + R[2, 2] * zu + t[2]
-                rho, r, gv, gh = _vessel_rho(qx, qy, qz, k, seg_a, seg_b, seg_r0, seg_r1, seg_v, seg_lo, seg_hi, vz, flat, widen)
+                rho, r, gv, gh, hint = _vessel_rho(qx, qy, qz, k, hint, seg_a, seg_d, seg_il2, seg_n1,
+                                                   seg_r0, seg_r1, seg_lo, seg_hi, flat, widen)
                 if rho < 1.0:
                     cnt += 1
         out[i] = cnt / (n_sub * n_sub)
     return out
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def _finish(re, im, att_db, gain_db_row, noise_amp, noise_seed, dr_db, offset_db, image, env):
+    """Attenuation, electronic noise (before TGC), TGC, envelope and the
+    linear-in-dB grey map, fused into one pass."""
+    H, W = re.shape
+    k_db = math.log(10.0) / 20.0
+    for v in prange(H):
+        g = math.exp(gain_db_row[v] * k_db)
+        for u in range(W):
+            a = math.exp(att_db[v, u] * k_db)
+            x = re[v, u] * a
+            y = im[v, u] * a
+            if noise_amp > 0.0:
+                h = _hash3(np.int64(u), np.int64(v), np.int64(0), noise_seed)
+                # sum of two uniforms per component: zero mean, unit variance
+                x += noise_amp * 1.7320508 * ((h & np.uint64(0xFFFF)) / 65536.0 + ((h >> np.uint64(16)) & np.uint64(0xFFFF)) / 65536.0 - 1.0)
+                y += noise_amp * 1.7320508 * (((h >> np.uint64(32)) & np.uint64(0xFFFF)) / 65536.0 + (h >> np.uint64(48)) / 65536.0 - 1.0)
+            e = math.sqrt(x * x + y * y) * g
+            env[v, u] = e
+            db = 20.0 * math.log10(e if e > 1e-12 else 1e-12) + offset_db
+            q = 255.0 * (db + dr_db) / dr_db
+            if q < 0.0:
+                q = 0.0
+            elif q > 255.0:
+                q = 255.0
+            image[v, u] = np.uint8(math.floor(q + 0.5))
 
 
 # ---------------------------------------------------------------------------------
@@ -471,6 +514,7 @@ class Simulator:
         vbox = np.zeros((MAX_VESSELS, 4), dtype=np.int64)
         strain = max(mean_indent_mm, 0.0) / tis.compression_depth_mm if self.effects.compression else 0.0
         T_pw = invert_transform(T_world_probe)
+        keep = []
         for k, ves in enumerate(self._vessels):
             c = float(np.clip(1.5 * ves.compliance * strain, 0.0, 0.7))
             flat[k] = c
@@ -486,6 +530,10 @@ class Simulator:
             lo = np.minimum(pa, pb) - reach
             hi = np.maximum(pa, pb) + reach
             near = (lo[:, 1] <= 0) & (hi[:, 1] >= 0)
+            near &= (hi[:, 0] >= -geom.array_length_mm / 2) & (lo[:, 0] <= geom.array_length_mm / 2)
+            near &= (hi[:, 2] >= -1.0) & (lo[:, 2] <= geom.depth_mm + geom.eps0_mm + 20.0)
+            idx = np.nonzero(near)[0] + self._seg_lo[k]
+            keep.append(idx)
             if not near.any():
                 vbox[k] = (1, 0, 1, 0)  # empty box
                 continue
@@ -497,7 +545,20 @@ class Simulator:
             v0 = int(np.floor((zmin - geom.eps0_mm) / geom.spacing_z_mm)) - 1
             v1 = int(np.ceil((zmax - geom.eps0_mm) / geom.spacing_z_mm)) + 1
             vbox[k] = (max(u0, 0), min(u1, geom.width_px - 1), max(v0, 0), min(v1, geom.height_px - 1))
-        return n_v, flat, widen, wall_ratio, wall_echo, wall_refl, vbox
+        # only the segments near the image plane take part in this frame
+        counts = [len(i) for i in keep]
+        sel = np.concatenate(keep) if keep else np.zeros(0, np.int64)
+        a = np.ascontiguousarray(self._seg_a[sel]).reshape(-1, 3)
+        d = np.ascontiguousarray(self._seg_b[sel] - self._seg_a[sel]).reshape(-1, 3)
+        L2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
+        tan = d / np.sqrt(L2)[:, None]
+        vz = T_world_probe[:3, 2]
+        n1 = vz[None] - (tan @ vz)[:, None] * tan
+        n1 /= np.linalg.norm(n1, axis=1, keepdims=True) + 1e-12
+        lo_i = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64) if counts else np.zeros(0, np.int64)
+        segs = (a, d, 1.0 / L2, np.ascontiguousarray(n1), np.ascontiguousarray(self._seg_r0[sel]),
+                np.ascontiguousarray(self._seg_r1[sel]), lo_i, np.cumsum(counts).astype(np.int64))
+        return n_v, flat, widen, wall_ratio, wall_echo, wall_refl, vbox, segs
 
     def _elevation_profile(self, z_mm: np.ndarray, settings: AcquisitionSettings) -> np.ndarray:
         """Elevation weights [row, fractional bin, sample], unit energy per pixel.
@@ -550,7 +611,7 @@ class Simulator:
             col_delta = np.full(W, float(indentation_mm))
         coupled = col_delta > -0.3  # columns whose face touches the gel
         mean_indent = float(np.mean(col_delta[coupled])) if coupled.any() else 0.0
-        n_v, flat, widen, wall_ratio, wall_echo, wall_refl, vbox = self._vessel_params(T, mean_indent, geom)
+        n_v, flat, widen, wall_ratio, wall_echo, wall_refl, vbox, segs = self._vessel_params(T, mean_indent, geom)
 
         z_rows = z0 + np.arange(H) * dz
         elev_w = self._elevation_profile(z_rows, settings)
@@ -571,7 +632,7 @@ class Simulator:
         _render_kernel(
             R, t, W, H, dx, dz, x0, z0,
             np.ascontiguousarray(col_delta), tis.compression_depth_mm, fx.compression,
-            self._seg_a, self._seg_b, self._seg_r0, self._seg_r1, self._seg_v, self._seg_lo, self._seg_hi, n_v,
+            *segs, n_v,
             flat, widen, wall_ratio, wall_echo, wall_refl, vbox,
             self._refl_c, self._refl_r, self._refl_R,
             surf_kind, surf_radius, self.phantom.bottom_mm, self.phantom.half_size_mm[0], self.phantom.half_size_mm[1],
@@ -626,36 +687,33 @@ class Simulator:
         if fx.focal_gain:
             dof = 7.0 * (SPEED_OF_SOUND_M_S / (f * 1e3)) * 2.0 ** 2 + 4.0
             gain_db += (3.0 * np.exp(-(((z_rows - settings.focus_mm) / dof) ** 2)))[:, None].astype(np.float32)
-        amp = np.power(10.0, att_db / 20.0, dtype=np.float32)
-        re = re * amp
-        im = im * amp
-        if fx.noise:
-            rng = np.random.default_rng((self.phantom.seed * 1_000_003 + noise_seed) & 0xFFFFFFFF)
-            noise_amp = 10 ** (-70.0 / 20.0)
-            re = re + rng.standard_normal((H, W), np.float32) * noise_amp
-            im = im + rng.standard_normal((H, W), np.float32) * noise_amp
         tgc = settings.tgc_slope_db_per_cm
         if tgc is None:
             tgc = 2.0 * tis.attenuation_db_cm_mhz * f if fx.attenuation else 0.0
         if fx.tgc:
             gain_db = gain_db + (tgc * z_rows / 10.0)[:, None].astype(np.float32)
-        env = np.sqrt(re * re + im * im) * np.power(10.0, gain_db / 20.0, dtype=np.float32)
-        image = envelope_to_grey(env, settings)
+        noise_amp = 10 ** (-70.0 / 20.0) if fx.noise else 0.0
+        nseed = (self.phantom.seed * 1_000_003 + noise_seed) & 0x7FFFFFFF
+        image = np.empty((H, W), np.uint8)
+        env = np.empty((H, W), np.float32)
+        _finish(np.ascontiguousarray(re, np.float32), np.ascontiguousarray(im, np.float32),
+                np.ascontiguousarray(att_db, np.float32), np.ascontiguousarray(gain_db[:, 0], np.float32),
+                noise_amp, np.int64(nseed), settings.dynamic_range_db, settings.gain_db - REFERENCE_DB, image, env)
 
         # masks: exact lumen cross-section (supersampled at the boundary)
         masks = {}
         for k, ves in enumerate(self._vessels):
             rho = out_rho[k]
             m = (rho < 1.0).astype(np.uint8)
-            r_px = max(float(self._vmax_r[k]) / min(dx, dz), 1.0)
-            band = np.abs(rho - 1.0) < 2.0 / r_px
+            # pixels within ~1 px of the boundary (smallest semi-axis) are supersampled
+            r_px = max(float(self._vessels[k].radii.min()) * (1.0 - flat[k]) / max(dx, dz), 1.0)
+            band = np.abs(rho - 1.0) < 1.2 / r_px
             if band.any():
                 cv_, cu_ = np.nonzero(band)
                 frac = _supersample_mask(
                     R, t, x0, z0, dx, dz, np.ascontiguousarray(col_delta), tis.compression_depth_mm, fx.compression,
                     cv_.astype(np.int64), cu_.astype(np.int64),
-                    self._seg_a, self._seg_b, self._seg_r0, self._seg_r1, self._seg_v, self._seg_lo, self._seg_hi,
-                    k, flat, widen, 4,
+                    *segs, k, flat, widen, 4,
                 )
                 m[cv_, cu_] = (frac >= 0.5).astype(np.uint8)
             m[:, ~coupled] = 0
