@@ -5,8 +5,9 @@
   GroupNormalization op only exists from opset 18/21 and needs a recent kernel).
 * The example input has batch 2 (a batch-1 example may freeze the batch axis);
   the batch axis is named ``batch`` and left dynamic.
-* onnxruntime is compared with PyTorch at batch 1, 2 and 10 on random frames and
-  on near-constant (dark) frames, where normalisation errors are largest. Above
+* onnxruntime is compared with PyTorch at batch 1, 2 and 10 on B-mode-like
+  synthetic frames (or real ones with ``--verify-data``) including near-constant
+  dark frames, where normalisation errors are largest. Above
   ``tolerance`` (1e-4 max abs logit difference) nothing is written.
 * The usseg metadata (input size, spacing, normalisation, threshold, preset,
   data manifest hash, verification result) goes into ``metadata_props``; the
@@ -79,22 +80,54 @@ def _ort_session(data: bytes, threads: int = 2):
     return ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
 
 
-def verify(model: UNet, onnx_bytes: bytes, input_hw, batches=VERIFY_BATCHES, seed: int = 0) -> dict[int, float]:
-    """Max abs logit difference ORT vs PyTorch for each batch size."""
+def bmode_like_frames(n: int, input_hw, seed: int = 0) -> np.ndarray:
+    """(n, 1, H, W) float32 frames in [0, 1] that look like B-mode: Rayleigh speckle, dark
+    elliptical lumens, a bright skin line, depth attenuation; every third one near-constant
+    and dark (low variance magnifies normalisation error)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    h, w = input_hw
+    out = np.zeros((n, 1, h, w), np.float32)
+    for i in range(n):
+        if i % 3 == 2:
+            out[i, 0] = 0.02 + 1e-3 * rng.random((h, w))
+            continue
+        amp = cv2.GaussianBlur(rng.rayleigh(1.0, (h, w)).astype(np.float32), (0, 0), 1.0)
+        depth = np.linspace(1.0, rng.uniform(0.4, 0.9), h, dtype=np.float32)[:, None]
+        img = np.clip((0.25 + 0.2 * amp) * depth, 0, 1)
+        img[: max(2, h // 40)] = rng.uniform(0.7, 1.0)
+        mask = np.zeros((h, w), np.uint8)
+        for _ in range(int(rng.integers(1, 3))):
+            c = (int(rng.uniform(0.2, 0.8) * w), int(rng.uniform(0.3, 0.8) * h))
+            ax = (int(rng.uniform(0.05, 0.2) * w), int(rng.uniform(0.05, 0.15) * h))
+            cv2.ellipse(mask, c, ax, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        img = np.where(mask > 0, 0.04 * amp, img)
+        out[i, 0] = np.clip(img, 0, 1)
+    return out
+
+
+def verify(model: UNet, onnx_bytes: bytes, input_hw, batches=VERIFY_BATCHES, seed: int = 0,
+           frames: np.ndarray | None = None) -> dict[int, float]:
+    """Max abs logit difference ORT vs PyTorch for each batch size.
+
+    Inputs are B-mode-like frames (``bmode_like_frames``) or, when given, real
+    frames (``frames``, (N, 1, H, W) in [0, 1]). Uniform white noise is not
+    used: it drives a trained net to |logits| > 30, far outside what it sees,
+    where fp32 accumulation-order differences between MLAS and PyTorch
+    convolutions alone reach ~2e-4 (measured; onnxruntime vs float64 PyTorch).
+    """
     sess = _ort_session(onnx_bytes)
-    g = torch.Generator().manual_seed(seed)
     diffs = {}
     for b in batches:
-        x = torch.rand(b, 1, *input_hw, generator=g)
-        # near-constant dark frames: low variance magnifies normalisation error
-        x[b // 2:] = 0.02 + 1e-3 * torch.rand(b - b // 2, 1, *input_hw, generator=g)
-        with torch.no_grad():
-            ref = model(x).numpy()
-        out = sess.run(None, {INPUT_NAME: x.numpy()})[0]
-        if out.shape != ref.shape:
-            diffs[b] = float("inf")
+        if frames is not None and len(frames):
+            x = frames[np.arange(b) % len(frames)]
         else:
-            diffs[b] = float(np.abs(out - ref).max())
+            x = bmode_like_frames(b, input_hw, seed + b)
+        with torch.no_grad():
+            ref = model(torch.from_numpy(np.ascontiguousarray(x))).numpy()
+        out = sess.run(None, {INPUT_NAME: np.ascontiguousarray(x)})[0]
+        diffs[b] = float("inf") if out.shape != ref.shape else float(np.abs(out - ref).max())
     return diffs
 
 
@@ -118,8 +151,19 @@ def to_onnx_bytes(model: UNet, input_hw, metadata: dict) -> bytes:
     return proto.SerializeToString()
 
 
+def load_verify_frames(data, input_hw, n: int = 10) -> np.ndarray:
+    from usseg.dataset import load_pair, open_dataset
+
+    idx = open_dataset(data)
+    if not idx.names:
+        raise UsageError(f"{data}: dataset has no frames to verify the export with")
+    names = idx.names[:: max(1, len(idx.names) // n)][:n]
+    return np.stack([load_pair(idx, nm, tuple(input_hw))[0] for nm in names]).astype(np.float32)[:, None] / 255.0
+
+
 def export_checkpoint(
-    checkpoint: str | os.PathLike, out: str | os.PathLike, tolerance: float = TOLERANCE, log=print
+    checkpoint: str | os.PathLike, out: str | os.PathLike, tolerance: float = TOLERANCE, log=print,
+    verify_data: str | os.PathLike | None = None,
 ) -> dict:
     """Export, verify and atomically write; returns the embedded metadata."""
     checkpoint, out = Path(checkpoint), Path(out)
@@ -132,7 +176,8 @@ def export_checkpoint(
         raise ExportError(f"{checkpoint}: input size {input_hw} is not divisible by {model.size_divisor}")
     meta = build_metadata(ckpt)
     data = to_onnx_bytes(model, input_hw, meta)
-    diffs = verify(model, data, input_hw)
+    frames = load_verify_frames(verify_data, input_hw) if verify_data else None
+    diffs = verify(model, data, input_hw, frames=frames)
     for b, d in diffs.items():
         log(f"verify batch {b:2d}: max |logit(onnxruntime) - logit(torch)| = {d:.2e}")
     worst = max(diffs.values())
@@ -140,7 +185,8 @@ def export_checkpoint(
         raise ExportError(
             f"{out}: not written: onnxruntime differs from PyTorch by {worst:.2e} > {tolerance:.0e} (max abs logit)"
         )
-    meta["verification"] = {"max_abs_logit_diff": {str(b): d for b, d in diffs.items()}, "tolerance": tolerance}
+    meta["verification"] = {"max_abs_logit_diff": {str(b): d for b, d in diffs.items()}, "tolerance": tolerance,
+                            "inputs": str(verify_data) if verify_data else "bmode_like_frames"}
     data = _restamp(data, meta)
     atomic_write_bytes(out, data)
     log(f"wrote {out} ({len(data) / 1e6:.1f} MB, opset {OPSET}, dynamic batch, preset {meta['preset']})")
