@@ -71,8 +71,12 @@ def run(args) -> int:
     else:
         raise UsageError(f"{src}: no such folder or .zip")
     try:
-        files = _list(folder)
         mask_dir = Path(args.masks) if args.masks else None
+        if (folder / "images").is_dir() and (folder / "masks").is_dir() and mask_dir is None:
+            folder, mask_dir = folder / "images", folder / "masks"  # a dataset-shaped folder or zip
+        elif mask_dir is not None and tmp is not None and not mask_dir.is_absolute() and (folder / mask_dir).is_dir():
+            mask_dir = folder / mask_dir  # --masks names a folder inside the zip
+        files = _list(folder)
         if mask_dir is not None:
             if not mask_dir.is_dir():
                 raise UsageError(f"--masks {mask_dir}: no such folder")
@@ -136,7 +140,7 @@ def run(args) -> int:
                         box = cropper.box
                     row = {"recording": rec, "sweep_id": rec, "frame_index": i,
                            "subject": args.subject or subject_of.get(f.stem),
-                           "source": {"file": str(f.resolve()) if tmp is None else f"{src.resolve()}!{f.relative_to(folder)}",
+                           "source": {"file": str(f.resolve()) if tmp is None else f"{src.resolve()}!{f.relative_to(tmp.name).as_posix()}",
                                       "mask": str(masks[f.stem].resolve()) if mask_dir is not None else None}}
                     ds.add(f.stem, ci, cm, row, box)
             bar.close()

@@ -94,6 +94,23 @@ def test_images_with_masks_skips_bad_masks(tmp_path):
     assert abs(int(m.sum()) - int(np.pi * 81)) < 30
 
 
+def test_zip_with_images_and_masks_folders(tmp_path):
+    z = tmp_path / "export.zip"
+    rng = np.random.default_rng(3)
+    with zipfile.ZipFile(z, "w") as zf:
+        for i in range(3):
+            img = synth_frame(rng, (40, 50), (25, 20), 6)
+            m = np.zeros((40, 50), np.uint8)
+            cv2.circle(m, (25, 20), 6, 255, -1)
+            zf.writestr(f"images/case_{i}.png", cv2.imencode(".png", img)[1].tobytes())
+            zf.writestr(f"masks/case_{i}.png", cv2.imencode(".png", m)[1].tobytes())
+    out = tmp_path / "ds"
+    assert cli(["import-images", str(z), "--out", str(out), "--size", "native", "--crop", "none"]) == 0
+    r = rows(out)
+    assert [x["name"] for x in r] == ["case_0", "case_1", "case_2"] and all(x["has_vessel"] for x in r)
+    assert r[0]["source"]["file"].endswith("export.zip!images/case_0.png")
+
+
 def test_zip_slip_is_refused(tmp_path, capsys):
     z = tmp_path / "bad.zip"
     with zipfile.ZipFile(z, "w") as zf:
