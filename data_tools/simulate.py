@@ -32,7 +32,7 @@ from usseg.dataset import (
     write_manifest,
 )
 from usseg.geometry import axis_angle_matrix, make_transform, probe_rotation
-from usseg.phantom import CylinderSurface, FlatSurface, Phantom, Reflector, TissueParams, Vessel
+from usseg.phantom import CylinderSurface, FlatSurface, Phantom, Reflector, TissueParams, Vessel, random_layers
 from usseg.settings import AcquisitionSettings, SettingsError
 from usseg.simulator import Simulator, grey_mapping
 
@@ -60,6 +60,7 @@ class SimConfig:
     no_vessel_rate: float = 0.05  # frames with the vessel out of view
     distractor_rate: float = 0.3  # sweeps with a second (vein) vessel
     surface: str = "mixed"  # flat | cylinder | mixed
+    scene: str = "phantom"  # phantom (the paper's gel) | anatomy (in-vivo-like layers) | mixed
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -126,10 +127,11 @@ def plan_sweep(cfg: SimConfig, sweep: int):
     )
     focus = min(_u(rng, cfg.focus_mm), settings.depth_mm - 1.0)
     settings = settings.with_(focus_mm=round(focus, 2))
+    anatomy = cfg.scene == "anatomy" or (cfg.scene == "mixed" and rng.uniform() < 0.5)
     tissue = TissueParams(
         pulp_g_per_l=rng.uniform(3.0, 5.0),
         attenuation_db_cm_mhz=rng.uniform(0.3, 0.7),
-        density_variation=rng.uniform(0.1, 0.35),
+        density_variation=rng.uniform(0.3, 0.6) if anatomy else rng.uniform(0.1, 0.35),
         contact_stiffness_n_per_mm=rng.uniform(2.0, 4.0),
     )
     if cfg.surface == "cylinder" or (cfg.surface == "mixed" and rng.uniform() < 0.25):
@@ -154,7 +156,7 @@ def plan_sweep(cfg: SimConfig, sweep: int):
             if kind == "aneurysm":
                 v = v.with_aneurysm(rng.uniform(0.4, 0.6), rng.uniform(15, 30), rng.uniform(1.3, 1.8))
         vessels.append(v)
-        if rng.uniform() < cfg.distractor_rate:
+        if rng.uniform() < (max(cfg.distractor_rate, 0.6) if anatomy else cfg.distractor_rate):
             r2 = rng.uniform(2.0, 5.0)
             side = rng.choice([-1, 1]) * (radius + r2 + rng.uniform(2.0, 8.0))
             z2 = -float(np.clip(depth_c + rng.uniform(-4, 4), r2 + 2, settings.depth_mm - r2 - 2))
@@ -164,8 +166,9 @@ def plan_sweep(cfg: SimConfig, sweep: int):
         Reflector((float(rng.uniform(-15, 15)), float(rng.uniform(-60, 60)), -float(rng.uniform(3, 30))), float(rng.uniform(0.3, 1.0)))
         for _ in range(int(rng.integers(0, 3)))
     )
+    layers = random_layers(rng, settings.depth_mm) if anatomy else ()
     phantom = Phantom(vessels=tuple(vessels), surface=surface, tissue=tissue, reflectors=reflectors,
-                      seed=int(rng.integers(0, 2**31 - 1)))
+                      seed=int(rng.integers(0, 2**31 - 1)), layers=layers)
     n = cfg.frames_per_sweep
     y = np.linspace(-cfg.sweep_length_mm / 2, cfg.sweep_length_mm / 2, n) * (1 if rng.uniform() < 0.5 else -1)
     yaw = np.radians(_smooth_walk(rng, n, *cfg.tilt_deg)) * rng.choice([-1, 1])
@@ -234,6 +237,7 @@ def _render_sweep(args):
             "probe_pose": np.round(fr["T"], 5).tolist(),
             "phantom_seed": phantom.seed,
             "surface": phantom.surface.kind,
+            "scene": "anatomy" if phantom.layers else "phantom",
             "n_vessels": len(phantom.vessels),
             "attenuation_db_cm_mhz": round(phantom.tissue.attenuation_db_cm_mhz, 4),
             "pulp_g_per_l": round(phantom.tissue.pulp_g_per_l, 3),
@@ -379,6 +383,8 @@ def add_parser(sub) -> None:
     p.add_argument("--no-vessel", action="store_true", help="homogeneous phantom (for speckle checks)")
     p.add_argument("--no-vessel-rate", type=float, default=0.05, help="fraction of frames with the vessel out of view")
     p.add_argument("--surface", choices=["flat", "cylinder", "mixed"], default="mixed")
+    p.add_argument("--scene", choices=["phantom", "anatomy", "mixed"], default="phantom",
+                   help="phantom: the paper's gel phantom; anatomy: in-vivo-like tissue layers and fascia; mixed: half each")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd)
 
@@ -396,7 +402,7 @@ def _cmd(a) -> int:
         n=a.n, seed=a.seed, frames_per_sweep=a.frames_per_sweep, frequency_mhz=a.frequency_mhz,
         dynamic_range_db=a.dynamic_range_db, depth_mm=a.depth_mm, focus_mm=a.focus_mm, gain_db=a.gain_db,
         radius_mm=radius, radius_is_range=is_range, tilt_deg=a.tilt_deg, force_n=a.force_n,
-        no_vessel=a.no_vessel, no_vessel_rate=0.0 if a.no_vessel else a.no_vessel_rate, surface=a.surface,
+        no_vessel=a.no_vessel, no_vessel_rate=0.0 if a.no_vessel else a.no_vessel_rate, surface=a.surface, scene=a.scene,
     )
     m = run(cfg, a.out, workers=a.workers, shard=a.shard, progress=not a.quiet)
     if m is not None:

@@ -189,6 +189,59 @@ class Vessel:
 
 
 @dataclass(frozen=True)
+class Layer:
+    """A tissue interface (fascia) below the surface, a wavy sheet in the
+    phantom frame: z = -depth + amplitude * sin(2 pi x / wavelength_x + phase_x)
+    * cos(2 pi y / wavelength_y + phase_y). Tissue below it has
+    ``echogenicity_below`` (relative to the gel); the sheet itself is a bright
+    specular line of ``reflectivity`` and ``thickness_mm``."""
+
+    depth_mm: float
+    amplitude_mm: float = 1.0
+    wavelength_x_mm: float = 40.0
+    wavelength_y_mm: float = 120.0
+    phase_x: float = 0.0
+    phase_y: float = 0.0
+    echogenicity_below: float = 1.0
+    reflectivity: float = 0.1
+    thickness_mm: float = 0.3
+    slope_x: float = 0.0  # tilt of the sheet across the image (dz/dx)
+
+    def height_mm(self, x_mm, y_mm):
+        x = np.asarray(x_mm, float)
+        y = np.asarray(y_mm, float)
+        return -self.depth_mm + self.slope_x * x + self.amplitude_mm * np.sin(2 * np.pi * x / self.wavelength_x_mm + self.phase_x) * np.cos(
+            2 * np.pi * y / self.wavelength_y_mm + self.phase_y
+        )
+
+
+def random_layers(rng: np.random.Generator, max_depth_mm: float = 40.0) -> tuple:
+    """In-vivo-like layering (skin, fat, muscle bellies separated by fascia):
+    dark, uneven regions and bright curvilinear lines, as in real neck or arm scans."""
+    n = int(rng.integers(3, 8))
+    depths = np.sort(rng.uniform(1.5, max_depth_mm, n + 2))
+    keep = [depths[0]]
+    for d in depths[1:]:
+        if d - keep[-1] > 4.0:
+            keep.append(d)
+    return tuple(
+        Layer(
+            depth_mm=float(d),
+            amplitude_mm=float(rng.uniform(0.3, 2.5)),
+            wavelength_x_mm=float(rng.uniform(15, 60)),
+            slope_x=float(rng.uniform(-0.12, 0.12)),
+            wavelength_y_mm=float(rng.uniform(40, 200)),
+            phase_x=float(rng.uniform(0, 2 * np.pi)),
+            phase_y=float(rng.uniform(0, 2 * np.pi)),
+            echogenicity_below=float(np.exp(rng.uniform(np.log(0.08), np.log(0.9)))),
+            reflectivity=float(rng.uniform(0.03, 0.2)),
+            thickness_mm=float(rng.uniform(0.2, 0.6)),
+        )
+        for d in keep
+    )
+
+
+@dataclass(frozen=True)
 class Phantom:
     """Surface + tissue + vessels + reflectors, with a seed that freezes the speckle."""
 
@@ -199,6 +252,7 @@ class Phantom:
     seed: int = 0
     half_size_mm: tuple = (60.0, 150.0)  # |x|, |y| extent of the gel block
     bottom_mm: float = -70.0  # the block's floor
+    layers: tuple = ()  # Layer interfaces (in-vivo-like scenes); empty for a gel phantom
 
     @classmethod
     def paper(cls, radius_mm: float = 7.5, depth_mm: float = 18.0, length_mm: float = 200.0, seed: int = 0, **kw) -> "Phantom":

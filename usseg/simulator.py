@@ -216,7 +216,7 @@ def _render_kernel(
     surf_kind, surf_radius, bottom_z, half_x, half_y,
     echo_lowfreq, lumen_echo, seed, lattice, clump_cell, clump_p, clump_gain,
     el_step, elev_w, speckle_on, specular_on, shadow_on, texture_on, enh_on,
-    alpha_tissue,
+    alpha_tissue, iface_v, iface_cos, iface_refl, iface_th, layer_echo,
     out_re, out_im, out_alpha, out_loss, out_rho, out_inside,
 ):
     ex = R[0, 1]
@@ -264,6 +264,22 @@ def _render_kernel(
             alpha = alpha_tissue
             loss = 0.0
             spec = 0.0
+            n_l = iface_v.shape[0]
+            if n_l > 0:  # tissue layers: region echogenicity and bright fascia lines
+                layer = 0
+                for k in range(n_l):
+                    vk = iface_v[k, u]
+                    if v > vk:
+                        layer = k + 1
+                    d = abs(v - vk)
+                    if d < iface_th[k]:
+                        wl = 1.0 - d / iface_th[k]
+                        if specular_on:  # brightness varies along the fascia
+                            lf = echo_lowfreq[v, u] if texture_on else 1.0
+                            spec += iface_refl[k] * iface_cos[k, u] ** 4 * wl * 120.0 * lf ** 6
+                        if shadow_on:
+                            loss += 0.5 * wl
+                amp *= layer_echo[layer]
             for k in range(n_v):
                 if u < vbox[k, 0] or u > vbox[k, 1] or v < vbox[k, 2] or v > vbox[k, 3]:
                     out_rho[k, v, u] = 1e3
@@ -274,10 +290,12 @@ def _render_kernel(
                 rw = 1.0 + wall_ratio[k]
                 if rho < 1.0:
                     amp = lumen_echo
+                    spec = 0.0  # no tissue interfaces inside a vessel
                     if enh_on:
                         alpha = 0.002
                 elif rho < rw:
                     amp = wall_echo[k] * (echo_lowfreq[v, u] if texture_on else 1.0)
+                    spec = 0.0
                 # specular lines on both interfaces, strongest facing the beam
                 if specular_on or shadow_on:
                     gn = math.sqrt(gv * gv + gh * gh) + 1e-12
@@ -609,8 +627,11 @@ class Simulator:
         col_delta = self.indentation_mm(T, geom)
         if indentation_mm is not None:
             col_delta = np.full(W, float(indentation_mm))
-        coupled = col_delta > -0.3  # columns whose face touches the gel
-        mean_indent = float(np.mean(col_delta[coupled])) if coupled.any() else 0.0
+        # columns whose face touches the gel; pressed soft tissue bulges up and
+        # conforms to the face, widening the contact beyond the rigid geometry
+        touching = col_delta > -0.3
+        mean_indent = float(np.mean(col_delta[touching])) if touching.any() else 0.0
+        coupled = col_delta > -(0.3 + 0.6 * max(mean_indent, 0.0))
         n_v, flat, widen, wall_ratio, wall_echo, wall_refl, vbox, segs = self._vessel_params(T, mean_indent, geom)
 
         z_rows = z0 + np.arange(H) * dz
@@ -639,7 +660,7 @@ class Simulator:
             echo_lf, tis.lumen_echogenicity, np.int64(self.phantom.seed), LATTICE_MM, tis.clump_size_mm,
             tis.clump_probability, tis.clump_gain,
             ELEVATION_STEP_MM, elev_w, fx.speckle, fx.specular, fx.shadowing, fx.texture, fx.enhancement,
-            tis.attenuation_db_cm_mhz,
+            tis.attenuation_db_cm_mhz, *self._layer_rows(T, col_delta, geom),
             out_re, out_im, out_alpha, out_loss, out_rho, out_inside,
         )
         # columns not coupled to the gel (air under the probe edge) stay black
@@ -729,6 +750,37 @@ class Simulator:
             "reference_db": REFERENCE_DB,
         }
         return Frame(image, target, masks, info, env if keep_envelope else None)
+
+    def _layer_rows(self, T: np.ndarray, col_delta: np.ndarray, geom: ImageGeometry):
+        """Where each tissue interface crosses each image column (display rows,
+        after compression), its brightness factor (cos of the angle to the beam)
+        and the per-layer echogenicity."""
+        layers = self.phantom.layers
+        W = geom.width_px
+        if not layers:
+            z = np.zeros((0, W))
+            return z, z, np.zeros(0), np.zeros(0), np.ones(1)
+        xs = -geom.array_length_mm / 2 + (np.arange(W) + 0.5) * geom.spacing_x_mm
+        R, t = T[:3, :3], T[:3, 3]
+        L = self.phantom.tissue.compression_depth_mm
+        delta = np.clip(col_delta, 0.0, None) if self.effects.compression else np.zeros(W)
+        r22 = R[2, 2] if abs(R[2, 2]) > 1e-3 else -1e-3
+        rows = np.empty((len(layers), W))
+        for k, lay in enumerate(layers):
+            zu = (-lay.depth_mm - t[2] - R[2, 0] * xs) / r22
+            for _ in range(4):  # fixed point on the wavy sheet
+                qx = R[0, 0] * xs + R[0, 2] * zu + t[0]
+                qy = R[1, 0] * xs + R[1, 2] * zu + t[1]
+                zu = (lay.height_mm(qx, qy) - t[2] - R[2, 0] * xs) / r22
+            D = zu + delta
+            zd = np.where(D < L, D * (1.0 - delta / L), D - delta)
+            rows[k] = (zd - geom.eps0_mm) / geom.spacing_z_mm - 0.5
+        slope = np.gradient(rows, axis=1) * geom.spacing_z_mm / geom.spacing_x_mm
+        cos = 1.0 / np.sqrt(1.0 + slope ** 2)
+        refl = np.array([lay.reflectivity for lay in layers])
+        th = np.array([max(lay.thickness_mm / geom.spacing_z_mm, 1.0) for lay in layers])
+        echo = np.array([1.0] + [lay.echogenicity_below for lay in layers])
+        return np.ascontiguousarray(rows), np.ascontiguousarray(cos), refl, th, echo
 
     def _lowfreq_echo(self, R, t, geom: ImageGeometry, step_px: int = 8) -> np.ndarray:
         tis = self.phantom.tissue
