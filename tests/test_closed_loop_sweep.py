@@ -14,10 +14,11 @@ from eval.scan_loop import ModelSegmenter, OracleSegmenter, SweepSpec, run_sweep
 
 REPO = Path(__file__).resolve().parents[1]
 FAST = SweepSpec(robot="kinematic", length_mm=25.0)
+GEOM = replace(FAST, renderer="geometric", compression=False)  # masks only: ~10x cheaper frames
 
 
 def test_oracle_sweep_converges_from_30_deg():
-    r = run_sweep(replace(FAST, initial_error_deg=30.0, initial_offset_mm=2.0, length_mm=40.0))
+    r = run_sweep(replace(GEOM, initial_error_deg=30.0, initial_offset_mm=2.0, length_mm=40.0))
     assert r.status == "completed", r.stop_reason
     assert r.travelled_mm >= 40.0
     steady = r.t_s >= 2.0
@@ -29,7 +30,7 @@ def test_oracle_sweep_converges_from_30_deg():
 
 
 def test_force_limit_stops_the_robot_during_a_sweep():
-    r = run_sweep(replace(FAST, push_n_per_s=20.0))
+    r = run_sweep(replace(GEOM, push_n_per_s=20.0))
     assert r.status == "stopped"
     assert "25 N" in r.stop_reason and "force" in r.stop_reason
 
@@ -101,7 +102,7 @@ class _Blind(OracleSegmenter):
 
 
 def test_lost_vessel_ends_after_the_timeout():
-    r = run_sweep(replace(FAST, lost_timeout_s=0.5, length_mm=60.0), segmenter=_Blind(40))
+    r = run_sweep(replace(GEOM, lost_timeout_s=0.5, length_mm=60.0), segmenter=_Blind(40))
     assert r.status == "lost" and "0.5 s" in r.stop_reason
     assert r.duration_s < 0.8 + 0.5 + 0.2 + 0.1
 
@@ -121,7 +122,7 @@ class _Misfit(OracleSegmenter):
 
 
 def test_distractor_vessel_is_not_followed():
-    r = run_sweep(replace(FAST, scenario="distractor", initial_error_deg=15.0, length_mm=30.0))
+    r = run_sweep(replace(GEOM, scenario="distractor", initial_error_deg=15.0, length_mm=30.0))
     assert r.status == "completed", r.stop_reason
     assert not r.lost.any()
 
