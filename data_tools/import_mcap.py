@@ -162,7 +162,13 @@ def _decoder(cache: dict, schema):
     return cache[schema.id]
 
 
+_AVOID = {"image": ("mask", "label", "seg", "overlay"), "pose": ("target", "goal", "cmd", "desired", "setpoint"),
+          "mask": (), "wrench": ()}
+
+
 def _pick_topic(bag: BagReader, wanted: str | None, types: tuple[str, ...], what: str) -> str | None:
+    """The topic asked for (checked), else the one of these types with most messages,
+    avoiding names that suggest something else (an image topic called .../mask, a pose .../target)."""
     if wanted:
         if wanted not in bag.topics:
             raise UsageError(f"{bag.path}: no topic {wanted!r}; topics: " + ", ".join(f"{t} ({s})" for t, s in bag.topics.items()))
@@ -172,7 +178,8 @@ def _pick_topic(bag: BagReader, wanted: str | None, types: tuple[str, ...], what
     found = [t for t, s in bag.topics.items() if s in types]
     if not found:
         return None
-    found.sort(key=lambda t: (-bag.counts.get(t, 0), t))
+    avoid = _AVOID.get(what, ())
+    found.sort(key=lambda t: (any(a in t.lower() for a in avoid), -bag.counts.get(t, 0), t))
     return found[0]
 
 
@@ -274,8 +281,17 @@ def run(args) -> int:
     if image_topic is None:
         listed = ", ".join(f"{t} ({s})" for t, s in bag.topics.items()) or "none"
         raise UsageError(f"{bag.path}: no image topic (sensor_msgs/msg/Image or CompressedImage); topics: {listed}")
-    image_type = bag.topics[image_topic]
     cache: dict = {}
+    mask_topic = None
+    if not args.no_masks:
+        if args.mask_topic:
+            mask_topic = _pick_topic(bag, args.mask_topic, rm.IMAGE_TYPES, "mask")
+        else:
+            cands = sorted(t for t, s_ in bag.topics.items() if s_ in rm.IMAGE_TYPES and t != image_topic
+                           and "mask" in t.lower())
+            mask_topic = cands[0] if len(cands) == 1 else None
+        if mask_topic == image_topic:
+            raise UsageError(f"--mask-topic {mask_topic} is also the image topic")
 
     # Peek at the first image for its frame_id (the probe frame in /tf, usually).
     image_frame = None
@@ -306,7 +322,7 @@ def run(args) -> int:
 
     recording = safe_name(args.recording or bag.path.stem)
     split = SweepSplit(args.max_gap_s, args.max_jump_mm, args.max_jump_deg)
-    info = {"kind": "mcap", "source": str(bag.path.resolve()), "image_topic": image_topic,
+    info = {"kind": "mcap", "source": str(bag.path.resolve()), "image_topic": image_topic, "mask_topic": mask_topic,
             "pose_source": track.source if track else None, "pose_tolerance_ms": args.pose_tolerance_ms,
             "crop": args.crop if isinstance(args.crop, str) else args.crop.as_list()}
     cropper = Cropper(args.crop)
@@ -314,7 +330,7 @@ def run(args) -> int:
     state = {"sweep": 0, "prev_t": None, "prev_T": None, "t0": None, "index": 0}
 
     with StagedDataset(args.out, args.size, args.spacing_mm, args.depth_mm, info) as ds:
-        def emit(img, t_ns, log_ns, seq):
+        def emit(img, t_ns, log_ns, seq, mask=None):
             i = state["index"]
             state["index"] += 1
             T, gap_ms = track.nearest(t_ns) if track else (None, None)
@@ -335,7 +351,7 @@ def run(args) -> int:
             state["prev_t"] = t_ns
             if pose_ok:
                 state["prev_T"] = T
-            ci, _ = cropper(img)
+            ci, cm = cropper(img, mask)
             if wrench is not None:
                 F, f_gap = wrench.nearest(t_ns)
                 force = {"force_n": np.round(F[0], 4).tolist(), "torque_nm": np.round(F[1], 5).tolist(),
@@ -349,33 +365,76 @@ def run(args) -> int:
                    "pose_gap_ms": None if gap_ms is None else round(gap_ms, 3), "pose_ok": bool(pose_ok), **force,
                    "source": {"file": str(bag.path.resolve()), "topic": image_topic, "log_time_ns": int(log_ns),
                               "sequence": int(seq)}}
-            ds.add(f"{recording}_{i:06d}", ci, None, row, cropper.box)
+            if mask_topic is not None:
+                row["source"]["mask_topic"] = mask_topic if mask is not None else None
+            ds.add(f"{recording}_{i:06d}", ci, cm, row, cropper.box)
 
-        total = bag.counts.get(image_topic)
-        for schema, _ch, msg in tqdm(bag.iter_raw([image_topic]), total=total, desc="import-mcap",
-                                     unit="frame", disable=None):
-            item = f"{image_topic}@{msg.log_time}"
+        def decode(schema, msg, topic):
+            item = f"{topic}@{msg.log_time}"
             try:
                 dec = _decoder(cache, schema)(msg.data)
-                if image_type == rm.IMAGE:
+                if bag.topics[topic] == rm.IMAGE:
                     img = rm.to_gray_u8(rm.decode_image(dec), dec.encoding)
                 else:
                     img = rm.decode_compressed_image(dec)
             except rm.UnsupportedEncoding as e:
                 ds.report.skip(item, str(e))
-                continue
+                return None, None
             except Exception as e:  # noqa: BLE001 - one bad message is a listed skip, not a crash
                 ds.report.skip(item, f"undecodable message ({type(e).__name__}: {e})")
-                continue
-            t_ns = rm.stamp_ns(dec.header.stamp) or msg.log_time
+                return None, None
+            return img, rm.stamp_ns(dec.header.stamp) or msg.log_time
+
+        def process(img, t_ns, log_ns, seq, mask):
+            """Hold the first frames until the crop is decided, then emit in order."""
             if not cropper._decided and len(pending) < cropper.n_probe:
                 cropper.feed(img)
-                pending.append((img, t_ns, msg.log_time, msg.sequence))
-                continue
+                pending.append((img, t_ns, log_ns, seq, mask))
+                return
             for p in pending:
                 emit(*p)
             pending.clear()
-            emit(img, t_ns, msg.log_time, msg.sequence)
+            emit(img, t_ns, log_ns, seq, mask)
+
+        # Frames wait (up to the pose tolerance, in stamp time) for the mask with their stamp
+        # (within --mask-tolerance-ms: a mask belongs to one frame, never to its neighbour).
+        tol_ns = int(args.pose_tolerance_ms * 1e6)
+        mask_tol_ns = int(args.mask_tolerance_ms * 1e6)
+        waiting: list[tuple] = []
+        masks_recent: dict[int, np.ndarray] = {}
+
+        def flush(now_ns: int | None):
+            while waiting and (now_ns is None or waiting[0][1] < now_ns - tol_ns):
+                img, t_ns, log_ns, seq = waiting.pop(0)
+                mask = None
+                if masks_recent:
+                    tm = min(masks_recent, key=lambda k: abs(k - t_ns))
+                    if abs(tm - t_ns) <= mask_tol_ns:
+                        m = masks_recent[tm]
+                        if m.shape == img.shape:
+                            mask = (m > 127).astype(np.uint8)
+                        else:
+                            ds.report.skip(f"{mask_topic}@{tm}", f"mask is {m.shape[1]}x{m.shape[0]} but its image is "
+                                                                 f"{img.shape[1]}x{img.shape[0]}; frame kept unlabelled")
+                process(img, t_ns, log_ns, seq, mask)
+            for k in [k for k in masks_recent if now_ns is not None and k < now_ns - 4 * tol_ns]:
+                del masks_recent[k]
+
+        topics = [image_topic] + ([mask_topic] if mask_topic else [])
+        total = sum(bag.counts.get(t, 0) for t in topics) or None
+        for schema, ch, msg in tqdm(bag.iter_raw(topics), total=total, desc="import-mcap", unit="msg", disable=None):
+            img, t_ns = decode(schema, msg, ch.topic)
+            if img is None:
+                continue
+            if ch.topic == image_topic:
+                if mask_topic is None:
+                    process(img, t_ns, msg.log_time, msg.sequence, None)
+                    continue
+                waiting.append((img, t_ns, msg.log_time, msg.sequence))
+            else:
+                masks_recent[t_ns] = img
+            flush(t_ns)
+        flush(None)
         for p in pending:
             emit(*p)
         if bag.damage:
@@ -398,6 +457,10 @@ def add_parser(sub) -> None:
     p.add_argument("--image-topic", default=None, help="default: the Image/CompressedImage topic with most messages")
     p.add_argument("--pose-topic", default=None, help="PoseStamped topic or /tf (default: found by type)")
     p.add_argument("--no-pose", action="store_true", help="ignore poses")
+    p.add_argument("--mask-topic", default=None,
+                   help="Image topic of masks (0/255) matched to frames by stamp (default: the one image topic named *mask*)")
+    p.add_argument("--no-masks", action="store_true", help="do not import a mask topic")
+    p.add_argument("--mask-tolerance-ms", type=float, default=1.0, help="a mask's stamp must be this close to its frame's")
     p.add_argument("--wrench-topic", default=None, help="WrenchStamped contact force topic (default: found by type)")
     p.add_argument("--probe-frame", default=None, help="probe frame in /tf (default: the image's frame_id)")
     p.add_argument("--base-frame", default=None, help="base frame in /tf (default: the root above the probe)")

@@ -42,11 +42,13 @@ def lumen_centre(i: int, n: int, size_hw) -> tuple[float, float]:
 def write_sweep_bag(path: str | Path, n_frames: int, size_hw=(64, 64), fps: float = 50.0, pose: str = "pose",
                     pose_rate_factor: int = 2, compressed: bool = False, encoding: str = "mono8",
                     t0_ns: int = 1_700_000_000_000_000_000, gap_after: int | None = None, pad_px: int = 0,
-                    pose_dropout: tuple[int, int] | None = None, seed: int = 0, chunk_size: int = 1 << 20) -> dict:
+                    pose_dropout: tuple[int, int] | None = None, seed: int = 0, chunk_size: int = 1 << 20,
+                    masks_every: int = 0) -> dict:
     """Write a bag; returns what was written (times, centres) for tests to check against.
 
     pose: 'pose' (PoseStamped on /probe_pose), 'tf' (/tf base->flange + /tf_static flange->probe) or 'none'.
     gap_after: insert a 2 s pause after this frame (a new sweep). pose_dropout: frames [a, b) have no pose.
+    masks_every: publish the true lumen mask (mono8 0/255) on /us/mask for every k-th frame (0: none).
     """
     from mcap_ros2.writer import Writer
 
@@ -80,6 +82,11 @@ def write_sweep_bag(path: str | Path, n_frames: int, size_hw=(64, 64), fps: floa
             else:
                 msg = rm.image_msg(img_out, t, "probe", encoding=encoding)
                 w.write_message("/us/image", S[rm.IMAGE], msg, log_time=t, sequence=i)
+            if masks_every and i % masks_every == 0:
+                m = np.zeros(size_hw, np.uint8)
+                yy, xx = np.mgrid[0 : size_hw[0], 0 : size_hw[1]]
+                m[(xx - c[0]) ** 2 + (yy - c[1]) ** 2 <= (min(size_hw) * 0.12) ** 2] = 255
+                w.write_message("/us/mask", S[rm.IMAGE], rm.image_msg(m, t, "probe"), log_time=t + 3_000_000, sequence=i)
             for k in range(pose_rate_factor):
                 tp = t + k * dt // pose_rate_factor
                 if pose_dropout and pose_dropout[0] <= i < pose_dropout[1]:

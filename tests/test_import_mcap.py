@@ -155,3 +155,22 @@ def test_corrupt_chunk_in_the_middle_is_detected_and_salvage_skips_only_it(tmp_p
     assert max(x["source"]["sequence"] for x in r) == 39
     skipped = json.loads((out / "dataset.json").read_text())["skipped"]
     assert any("damaged chunk" in s["reason"] for s in skipped)
+
+
+def test_mask_topic_matched_by_stamp(tmp_path):
+    bag = tmp_path / "m.mcap"
+    info = write_sweep_bag(bag, 12, size_hw=(48, 64), masks_every=3)
+    out = tmp_path / "ds"
+    assert cli(["import-mcap", str(bag), "--out", str(out), "--size", "native", "--crop", "none"]) == 0
+    r = rows(out)
+    assert [x["labelled"] for x in r] == [i % 3 == 0 for i in range(12)]
+    idx = open_dataset(out)
+    from usseg.dataset import load_pair
+
+    _, m = load_pair(idx, "m_000006")
+    ys, xs = np.nonzero(m)
+    u, v = info["centres_uv"][6]
+    assert abs(xs.mean() - u) < 1 and abs(ys.mean() - v) < 1
+    assert json.loads((out / "dataset.json").read_text())["imports"][0]["mask_topic"] == "/us/mask"
+    assert cli(["import-mcap", str(bag), "--out", str(tmp_path / "d2"), "--no-masks"]) == 0
+    assert not any(x["labelled"] for x in rows(tmp_path / "d2"))
