@@ -56,9 +56,11 @@ from .settings import AcquisitionSettings
 REFERENCE_DB = 30.0  # white point: 20log10 of the envelope that maps to grey 255 at gain 0 (tissue ~32 dB below)
 SPEED_OF_SOUND_M_S = 1540.0
 LATTICE_MM = 0.12  # scatterer cell size (below the pixel size)
-ELEVATION_STEP_MM = 0.2  # spacing of the world-anchored elevation samples
-N_ELEVATION = 7
+ELEVATION_STEP_MM = 0.25  # spacing of the world-anchored elevation samples
+N_ELEVATION = 5
 N_FRAC = 16  # fractional-position bins of the elevation weight table
+NOISE_TABLE = 509  # electronic noise: windows of one fixed complex Gaussian table (prime size)
+_NOISE = np.random.default_rng(20211).standard_normal((2, NOISE_TABLE, NOISE_TABLE)).astype(np.float32) / np.sqrt(2.0)
 MAX_VESSELS = 8
 
 
@@ -445,7 +447,7 @@ def _supersample_mask(R, t, xs, zs, dx, dz, col_delta, comp_depth, comp_on, cand
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def _finish(re, im, att_db, gain_db_row, noise_amp, noise_seed, dr_db, offset_db, image, env):
+def _finish(re, im, att_db, gain_db_row, noise_amp, noise, ox, oy, dr_db, offset_db, image, env):
     """Attenuation, electronic noise (before TGC), TGC, envelope and the
     linear-in-dB grey map, fused into one pass."""
     H, W = re.shape
@@ -456,11 +458,9 @@ def _finish(re, im, att_db, gain_db_row, noise_amp, noise_seed, dr_db, offset_db
             a = math.exp(att_db[v, u] * k_db)
             x = re[v, u] * a
             y = im[v, u] * a
-            if noise_amp > 0.0:
-                h = _hash3(np.int64(u), np.int64(v), np.int64(0), noise_seed)
-                # sum of two uniforms per component: zero mean, unit variance
-                x += noise_amp * 1.7320508 * ((h & np.uint64(0xFFFF)) / 65536.0 + ((h >> np.uint64(16)) & np.uint64(0xFFFF)) / 65536.0 - 1.0)
-                y += noise_amp * 1.7320508 * (((h >> np.uint64(32)) & np.uint64(0xFFFF)) / 65536.0 + (h >> np.uint64(48)) / 65536.0 - 1.0)
+            if noise_amp > 0.0:  # a window of a fixed Gaussian table, shifted per frame
+                x += noise_amp * noise[0, (v + oy) % NOISE_TABLE, (u + ox) % NOISE_TABLE]
+                y += noise_amp * noise[1, (v + oy) % NOISE_TABLE, (u + ox) % NOISE_TABLE]
             e = math.sqrt(x * x + y * y) * g
             env[v, u] = e
             db = 20.0 * math.log10(e if e > 1e-12 else 1e-12) + offset_db
@@ -719,7 +719,7 @@ class Simulator:
         env = np.empty((H, W), np.float32)
         _finish(np.ascontiguousarray(re, np.float32), np.ascontiguousarray(im, np.float32),
                 np.ascontiguousarray(att_db, np.float32), np.ascontiguousarray(gain_db[:, 0], np.float32),
-                noise_amp, np.int64(nseed), settings.dynamic_range_db, settings.gain_db - REFERENCE_DB, image, env)
+                noise_amp, _NOISE, int(nseed % NOISE_TABLE), int((nseed // NOISE_TABLE) % NOISE_TABLE), settings.dynamic_range_db, settings.gain_db - REFERENCE_DB, image, env)
 
         # masks: exact lumen cross-section (supersampled at the boundary)
         masks = {}
