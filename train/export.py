@@ -1,8 +1,15 @@
 """Checkpoint -> ``model.onnx`` that verifies itself before it is written.
 
-* Legacy TorchScript exporter (``dynamo=False``) at opset 17: GroupNorm becomes
-  InstanceNormalization + Mul/Add, which every onnxruntime runs natively (the
-  GroupNormalization op only exists from opset 18/21 and needs a recent kernel).
+* Legacy TorchScript exporter (``dynamo=False``) at opset 17, whose ops every
+  onnxruntime runs natively (GroupNormalization only exists from opset 18/21).
+* GroupNorm is exported as :class:`ExportGroupNorm`: the same function, with
+  the group mean and variance taken in two passes and two levels (ReduceMean
+  over W, then over C/G x H). The default export (InstanceNormalization)
+  accumulates each group's 65k-element sums in fp32 in one go: measured on a
+  trained realtime model, onnxruntime then differed from PyTorch by up to
+  2.5e-4 on real carotid frames (1.2e-4 on B-mode-like ones) and failed the
+  1e-4 check; with ExportGroupNorm the difference is ~8e-6 (vs float64),
+  at about the same latency.
 * The example input has batch 2 (a batch-1 example may freeze the batch axis);
   the batch axis is named ``batch`` and left dynamic.
 * onnxruntime is compared with PyTorch at batch 1, 2 and 10 on B-mode-like
@@ -41,6 +48,41 @@ TOLERANCE = 1e-4
 
 class ExportError(UsageError):
     """Export failed verification or could not run; no file was written."""
+
+
+class ExportGroupNorm(torch.nn.Module):
+    """GroupNorm with numerically careful statistics for ONNX (same math as nn.GroupNorm)."""
+
+    def __init__(self, gn: torch.nn.GroupNorm):
+        super().__init__()
+        self.groups, self.eps = gn.num_groups, gn.eps
+        self.weight, self.bias = gn.weight, gn.bias
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = x.shape
+        y = x.reshape(b, self.groups, (c // self.groups) * h, w)
+        mu = y.mean(-1, keepdim=True).mean(-2, keepdim=True)
+        d = y - mu
+        var = (d * d).mean(-1, keepdim=True).mean(-2, keepdim=True)
+        y = (d * torch.rsqrt(var + self.eps)).reshape(b, c, h, w)
+        return y * self.weight[None, :, None, None] + self.bias[None, :, None, None]
+
+
+def for_export(model: UNet) -> torch.nn.Module:
+    """A deep copy of ``model`` with every GroupNorm replaced by ExportGroupNorm."""
+    import copy
+
+    m = copy.deepcopy(model).eval()
+
+    def swap(mod):
+        for name, child in mod.named_children():
+            if isinstance(child, torch.nn.GroupNorm):
+                setattr(mod, name, ExportGroupNorm(child))
+            else:
+                swap(child)
+
+    swap(m)
+    return m
 
 
 def model_from_checkpoint(ckpt: dict, path: str = "checkpoint") -> UNet:
@@ -139,7 +181,7 @@ def to_onnx_bytes(model: UNet, input_hw, metadata: dict) -> bytes:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            model, (x,), buf, input_names=[INPUT_NAME], output_names=[OUTPUT_NAME], opset_version=OPSET,
+            for_export(model), (x,), buf, input_names=[INPUT_NAME], output_names=[OUTPUT_NAME], opset_version=OPSET,
             dynamic_axes={INPUT_NAME: {0: "batch"}, OUTPUT_NAME: {0: "batch"}}, dynamo=False,
         )
     proto = onnx.load_from_string(buf.getvalue())
