@@ -104,7 +104,7 @@ def lateral_fwhm_mm(frequency_mhz: float, depth_mm: np.ndarray, focus_mm: float)
     w_f = 0.36 * (7.6 / frequency_mhz) ** 0.68
     z = np.asarray(depth_mm, dtype=float)
     near = 1.0 + 0.06 * np.clip((focus_mm - z) / max(focus_mm, 1e-6), 0.0, None) ** 2
-    far = 1.0 + 0.20 * np.clip((z - focus_mm) / 15.0, 0.0, None) ** 2
+    far = 1.0 + 0.16 * np.clip((z - focus_mm) / 15.0, 0.0, None) ** 2
     return w_f * near * far
 
 
