@@ -157,9 +157,10 @@ def evaluate(model: SegmentationModel, data: Path, spacing_mm=None, groups_filte
 
 def table_i(summary: dict, label: str) -> str:
     """The layout of the paper's Table I, plus IoU and the distances."""
+    unit = "px" if any(s.startswith("unknown") for s in summary.get("spacing_source", [])) else "mm"
     lines = [
         "Performance of Segmentation Algorithm",
-        f"{'Dataset':<24} {'Dice Coefficient':>18} {'Time (ms)':>10} {'IoU':>7} {'HD95 (mm)':>10} {'ASSD (mm)':>10} {'n':>5}",
+        f"{'Dataset':<24} {'Dice Coefficient':>18} {'Time (ms)':>10} {'IoU':>7} {f'HD95 ({unit})':>10} {f'ASSD ({unit})':>10} {'n':>5}",
         f"{label:<24} {summary['dice_mean']:>10.2f}±{summary['dice_sd']:<7.2f} {summary['latency_ms_median']:>10.1f} "
         f"{summary['iou_mean']:>7.3f} {summary['hd95_mm_mean']:>10.2f} {summary['assd_mm_mean']:>10.2f} {summary['n_images']:>5}",
     ]
