@@ -210,7 +210,7 @@ def _render_sweep(args):
         frame = None
         if not frame_complete(out, name):
             frame = sim.render(fr["T"], settings, noise_seed=sweep * 1000 + i)
-            write_frame(out, name, frame.image, frame.mask)
+            write_frame(out, name, frame.image, frame.mask, fsync=False)
             has = bool(frame.mask.any())
         else:
             has = bool(cv2.imread(str(out / "masks" / f"{name}.png"), cv2.IMREAD_GRAYSCALE).any())

@@ -211,14 +211,17 @@ def count_stats(index: DatasetIndex) -> dict:
     return counts
 
 
-def write_frame(root: Path, name: str, image: np.ndarray, mask01: np.ndarray) -> None:
-    """Write one pair atomically: image first, mask last, so a mask marks a complete frame."""
+def write_frame(root: Path, name: str, image: np.ndarray, mask01: np.ndarray, fsync: bool = True) -> None:
+    """Write one pair atomically: image first, mask last, so a mask marks a complete frame.
+
+    ``fsync=False`` keeps the kill-safety (temp file + rename) but skips the
+    per-file flush to disk; the manifest written at the end is always synced."""
     if image.dtype != np.uint8 or image.ndim != 2:
         raise DatasetError(f"{name}: image must be 2-D uint8, got {image.dtype} {image.shape}")
     if mask01.shape != image.shape:
         raise DatasetError(f"{name}: mask shape {mask01.shape} differs from image shape {image.shape}")
-    atomic_write_png(root / IMAGE_DIR / f"{name}.png", image)
-    atomic_write_png(root / MASK_DIR / f"{name}.png", (np.asarray(mask01) > 0).astype(np.uint8) * 255)
+    atomic_write_png(root / IMAGE_DIR / f"{name}.png", image, fsync=fsync)
+    atomic_write_png(root / MASK_DIR / f"{name}.png", (np.asarray(mask01) > 0).astype(np.uint8) * 255, fsync=fsync)
 
 
 def frame_complete(root: Path, name: str) -> bool:
