@@ -71,3 +71,16 @@ def test_invert_transform_and_line_angle():
 def test_zero_vector_is_rejected():
     with pytest.raises(ValueError):
         probe_rotation([0, 0, 0], [0, 0, 1])
+
+
+def test_so3_exp_log_roundtrip_including_half_turns():
+    from usseg.geometry import so3_exp, so3_log
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        w = rng.normal(size=3)
+        w *= rng.uniform(0, np.pi - 1e-3) / np.linalg.norm(w)
+        assert np.allclose(so3_log(so3_exp(w)), w, atol=1e-6)
+    R = so3_exp(np.array([0.0, 0.0, np.pi]))
+    assert np.allclose(so3_exp(so3_log(R)), R, atol=1e-6)
+    assert np.allclose(so3_log(np.eye(3)), 0)

@@ -161,3 +161,30 @@ def angle_between_lines_deg(a, b) -> float:
     """Angle between two undirected lines (0-90 deg): a centreline has no sign."""
     a, b = normalize(a), normalize(b)
     return float(np.degrees(np.arccos(np.clip(abs(np.dot(a, b)), 0.0, 1.0))))
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a rotation vector (axis * angle, rad)."""
+    w = np.asarray(w, dtype=float)
+    th = float(np.linalg.norm(w))
+    if th < 1e-12:
+        return np.eye(3)
+    return axis_angle_matrix(w / th, th)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vector of a rotation matrix, robust near 0 and near pi."""
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    c = min(1.0, max(-1.0, c))
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    angle = np.arccos(c)
+    if angle < 1e-6:
+        return 0.5 * v
+    if angle > np.pi - 1e-4:  # axis from the symmetric part
+        B = 0.5 * (R + np.eye(3))
+        i = int(np.argmax(np.diag(B)))
+        axis = B[:, i] / np.sqrt(max(B[i, i], 1e-12))
+        if np.dot(axis, v) < 0:
+            axis = -axis
+        return axis * angle
+    return v * (angle / (2.0 * np.sin(angle)))

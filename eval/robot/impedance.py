@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from usseg.geometry import so3_exp, so3_log  # noqa: F401  (re-exported for eval.robot users)
+
 from ._kernels import clip_rate_kernel, impedance_kernel
 from .iiwa14 import TORQUE_LIMITS_NM
 
@@ -53,34 +55,6 @@ class ImpedanceParams:
         if self.force_mode not in ("follow", "setpoint"):
             raise ValueError(f"force_mode must be 'follow' or 'setpoint', got {self.force_mode!r}")
         return self
-
-
-def so3_log(R: np.ndarray) -> np.ndarray:
-    """Rotation vector of a rotation matrix (robust near 0 and pi)."""
-    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
-    c = min(1.0, max(-1.0, c))
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    angle = np.arccos(c)
-    if angle < 1e-6:
-        return 0.5 * v
-    if angle > np.pi - 1e-4:
-        # axis from the symmetric part
-        B = 0.5 * (R + np.eye(3))
-        i = int(np.argmax(np.diag(B)))
-        axis = B[:, i] / np.sqrt(max(B[i, i], 1e-12))
-        if np.dot(axis, v) < 0:
-            axis = -axis
-        return axis * angle
-    return v * (angle / (2.0 * np.sin(angle)))
-
-
-def so3_exp(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
 
 
 class ImpedanceController:
