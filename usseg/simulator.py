@@ -447,29 +447,19 @@ def _supersample_mask(R, t, xs, zs, dx, dz, col_delta, comp_depth, comp_on, cand
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def _finish(re, im, att_db, gain_db_row, noise_amp, noise, ox, oy, dr_db, offset_db, image, env):
-    """Attenuation, electronic noise (before TGC), TGC, envelope and the
-    linear-in-dB grey map, fused into one pass."""
+def _echo_power(re, im, amp, gain_row, noise_amp, noise, ox, oy, out):
+    """|(re, im) * attenuation + electronic noise|^2 * TGC^2 (noise enters
+    before TGC, so it rises with depth). Transcendentals stay in numpy (SIMD)."""
     H, W = re.shape
-    k_db = math.log(10.0) / 20.0
     for v in prange(H):
-        g = math.exp(gain_db_row[v] * k_db)
+        g2 = gain_row[v] * gain_row[v]
         for u in range(W):
-            a = math.exp(att_db[v, u] * k_db)
-            x = re[v, u] * a
-            y = im[v, u] * a
+            x = re[v, u] * amp[v, u]
+            y = im[v, u] * amp[v, u]
             if noise_amp > 0.0:  # a window of a fixed Gaussian table, shifted per frame
                 x += noise_amp * noise[0, (v + oy) % NOISE_TABLE, (u + ox) % NOISE_TABLE]
                 y += noise_amp * noise[1, (v + oy) % NOISE_TABLE, (u + ox) % NOISE_TABLE]
-            e = math.sqrt(x * x + y * y) * g
-            env[v, u] = e
-            db = 20.0 * math.log10(e if e > 1e-12 else 1e-12) + offset_db
-            q = 255.0 * (db + dr_db) / dr_db
-            if q < 0.0:
-                q = 0.0
-            elif q > 255.0:
-                q = 255.0
-            image[v, u] = np.uint8(math.floor(q + 0.5))
+            out[v, u] = (x * x + y * y) * g2
 
 
 # ---------------------------------------------------------------------------------
@@ -655,7 +645,7 @@ class Simulator:
             np.ascontiguousarray(col_delta), tis.compression_depth_mm, fx.compression,
             *segs, n_v,
             flat, widen, wall_ratio, wall_echo, wall_refl, vbox,
-            self._refl_c, self._refl_r, self._refl_R,
+            *self._near_reflectors(T, geom),
             surf_kind, surf_radius, self.phantom.bottom_mm, self.phantom.half_size_mm[0], self.phantom.half_size_mm[1],
             echo_lf, tis.lumen_echogenicity, np.int64(self.phantom.seed), LATTICE_MM, tis.clump_size_mm,
             tis.clump_probability, tis.clump_gain,
@@ -715,11 +705,13 @@ class Simulator:
             gain_db = gain_db + (tgc * z_rows / 10.0)[:, None].astype(np.float32)
         noise_amp = 10 ** (-70.0 / 20.0) if fx.noise else 0.0
         nseed = (self.phantom.seed * 1_000_003 + noise_seed) & 0x7FFFFFFF
-        image = np.empty((H, W), np.uint8)
-        env = np.empty((H, W), np.float32)
-        _finish(np.ascontiguousarray(re, np.float32), np.ascontiguousarray(im, np.float32),
-                np.ascontiguousarray(att_db, np.float32), np.ascontiguousarray(gain_db[:, 0], np.float32),
-                noise_amp, _NOISE, int(nseed % NOISE_TABLE), int((nseed // NOISE_TABLE) % NOISE_TABLE), settings.dynamic_range_db, settings.gain_db - REFERENCE_DB, image, env)
+        power = np.empty((H, W), np.float32)
+        amp = np.exp(np.asarray(att_db, np.float32) * np.float32(np.log(10.0) / 20.0))
+        gain_row = np.exp(gain_db[:, 0].astype(np.float32) * np.float32(np.log(10.0) / 20.0))
+        _echo_power(np.ascontiguousarray(re, np.float32), np.ascontiguousarray(im, np.float32), amp, gain_row,
+                    noise_amp, _NOISE, int(nseed % NOISE_TABLE), int((nseed // NOISE_TABLE) % NOISE_TABLE), power)
+        image = power_to_grey(power, settings)
+        env = np.sqrt(power) if keep_envelope else None
 
         # masks: exact lumen cross-section (supersampled at the boundary)
         masks = {}
@@ -749,7 +741,18 @@ class Simulator:
             "flattening": {ves.name: float(flat[k]) for k, ves in enumerate(self._vessels)},
             "reference_db": REFERENCE_DB,
         }
-        return Frame(image, target, masks, info, env if keep_envelope else None)
+        return Frame(image, target, masks, info, env)
+
+    def _near_reflectors(self, T: np.ndarray, geom: ImageGeometry):
+        """Only the bubbles the image plane cuts take part in a frame."""
+        if len(self._refl_r) == 0:
+            return self._refl_c, self._refl_r, self._refl_R
+        T_pw = invert_transform(T)
+        c = self._refl_c @ T_pw[:3, :3].T + T_pw[:3, 3]
+        r = self._refl_r
+        keep = (np.abs(c[:, 1]) < r + 0.3) & (np.abs(c[:, 0]) < geom.array_length_mm / 2 + r) & (c[:, 2] < geom.depth_mm + r + 20)
+        return (np.ascontiguousarray(self._refl_c[keep]).reshape(-1, 3), np.ascontiguousarray(r[keep]),
+                np.ascontiguousarray(self._refl_R[keep]))
 
     def _layer_rows(self, T: np.ndarray, col_delta: np.ndarray, geom: ImageGeometry):
         """Where each tissue interface crosses each image column (display rows,
@@ -799,12 +802,18 @@ class Simulator:
         return np.ascontiguousarray(full[off:off + H, off:off + W]).astype(np.float64)
 
 
+def power_to_grey(power: np.ndarray, settings: AcquisitionSettings) -> np.ndarray:
+    """Log compression of the echo power |A|^2, linear in dB."""
+    dr = np.float32(settings.dynamic_range_db)
+    scale = np.float32(255.0 * 10.0 / np.log(10.0)) / dr  # grey levels per neper of power
+    offset = np.float32(255.0) * (np.float32(settings.gain_db - REFERENCE_DB) + dr) / dr
+    g = np.log(np.maximum(power, np.float32(1e-24))) * scale + offset
+    return np.clip(g + np.float32(0.5), 0, 255).astype(np.uint8)
+
+
 def envelope_to_grey(envelope: np.ndarray, settings: AcquisitionSettings) -> np.ndarray:
     """Log compression, linear in dB (see module docstring for the inverse)."""
-    dr = settings.dynamic_range_db
-    db = 20.0 * np.log10(np.maximum(envelope, 1e-12)) + settings.gain_db - REFERENCE_DB
-    g = 255.0 * (db + dr) / dr
-    return np.clip(np.rint(g), 0, 255).astype(np.uint8)
+    return power_to_grey(np.square(np.asarray(envelope, np.float32)), settings)
 
 
 def grey_to_envelope(grey: np.ndarray, settings: AcquisitionSettings) -> np.ndarray:
