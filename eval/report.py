@@ -30,17 +30,26 @@ PAPER = {
 }
 
 
-def _group_key(r) -> float:
-    return round(abs(float(r.spec.get("initial_error_deg", 0.0))), 1)
+def _group_key(r, binned: bool = False) -> float:
+    e = abs(float(r.spec.get("initial_error_deg", 0.0)))
+    return float(15.0 * np.floor(e / 15.0)) if binned else round(e, 1)
+
+
+def _groups(results) -> dict:
+    """Sweeps by initial error; random initial errors (simulation protocol) in 15-deg bins."""
+    binned = len({_group_key(r) for r in results}) > 8
+    out = {}
+    for r in results:
+        out.setdefault(_group_key(r, binned), []).append(r)
+    return dict(sorted(out.items())), binned
 
 
 def build_metrics(robot, operator=None, mp: MetricParams = MetricParams(), config: dict | None = None) -> dict:
     m = aggregate(robot, mp) if robot else {}
-    groups = {}
-    for r in robot or []:
-        groups.setdefault(_group_key(r), []).append(r)
+    groups, binned = _groups(robot or [])
     if len(groups) > 1:
-        m["by_initial_error"] = {f"{k:g}": _short(aggregate(v, mp)) for k, v in sorted(groups.items())}
+        m["by_initial_error"] = {(f"{k:g}-{k + 15:g}" if binned else f"{k:g}"): _short(aggregate(v, mp))
+                                 for k, v in groups.items()}
     if operator:
         m["operator"] = aggregate(operator, mp)
         if robot:
@@ -75,6 +84,7 @@ def write_report(out_dir, robot, operator=None, mp: MetricParams = MetricParams(
     out.mkdir(parents=True, exist_ok=True)
     m = build_metrics(robot, operator, mp, config)
     atomic_write_json(out / "metrics.json", _clean(m))
+    save_results(out / "sweeps.npz", list(robot or []) + list(operator or []))
     plots = []
     try:
         if robot:
@@ -131,10 +141,7 @@ def plot_error_curves(results, path, title: str = "robotic sweeps") -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups = {}
-    for r in results:
-        if r.t_s.size:
-            groups.setdefault(_group_key(r), []).append(r)
+    groups, binned = _groups([r for r in results if r.t_s.size])
     tmax = max((r.t_s.max() for r in results if r.t_s.size), default=1.0)
     grid = np.arange(0.0, tmax, 0.05)
     panels = [("e_or_com_deg", "e_or^com (deg)"), ("e_or_rea_deg", "e_or^rea (deg)"), ("e_ce_mm", "|e_ce| (mm)"),
@@ -142,11 +149,12 @@ def plot_error_curves(results, path, title: str = "robotic sweeps") -> str:
     fig, axes = plt.subplots(len(panels), 1, figsize=(8, 10), sharex=True)
     colors = plt.cm.viridis(np.linspace(0, 0.9, max(len(groups), 1)))
     for (attr, label), ax in zip(panels, axes):
-        for (k, rs), c in zip(sorted(groups.items()), colors):
+        for (k, rs), c in zip(groups.items(), colors):
             mu, sd = _curves(rs, attr, grid)
             if mu is None:
                 continue
-            ax.plot(grid, mu, color=c, label=f"initial {k:g} deg (n={len(rs)})")
+            name = f"{k:g}-{k + 15:g}" if binned else f"{k:g}"
+            ax.plot(grid, mu, color=c, label=f"initial {name} deg (n={len(rs)})")
             ax.fill_between(grid, mu - sd, mu + sd, color=c, alpha=0.25, linewidth=0)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
@@ -167,9 +175,8 @@ def plot_boxes(robot, operator, path, mp: MetricParams = MetricParams()) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups = {}
-    for r in robot:
-        groups.setdefault(f"robot {_group_key(r):g} deg", []).append(r)
+    g, binned = _groups(list(robot))
+    groups = {(f"robot {k:g}-{k + 15:g} deg" if binned else f"robot {k:g} deg"): v for k, v in g.items()}
     if operator:
         groups["operator"] = list(operator)
     panels = [("e_or_rea_deg", "|e_or^rea| (deg)"), ("e_ce_mm", "|e_ce| (mm)"), ("e_ra_mm", "|e_ra| (mm)")]
@@ -204,3 +211,46 @@ def _save(fig, path) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
     atomic_write_bytes(path, buf.getvalue())
+
+
+PER_FRAME = ("t_s", "e_or_rea_deg", "e_or_com_deg", "e_ce_mm", "e_ce_seg_mm", "e_ra_mm", "e_ra_deformed_mm",
+             "radius_est_mm", "radius_true_mm", "force_n", "lost", "degenerate")
+
+
+def save_results(path, results) -> None:
+    """Per-frame arrays of every sweep (sweep k: keys ``k/<name>``) plus the specs as JSON,
+    so reports can be redrawn and re-scored without re-running (``load_results``)."""
+    import io
+    import json
+
+    from usseg.atomic import atomic_write_bytes
+
+    arrays = {}
+    for k, r in enumerate(results):
+        for name in PER_FRAME:
+            arrays[f"{k}/{name}"] = np.asarray(getattr(r, name))
+        for name, v in r.timing_ms.items():
+            arrays[f"{k}/timing_{name}"] = np.asarray(v)
+    meta = [{"spec": _clean(r.spec), "status": r.status, "stop_reason": r.stop_reason, "travelled_mm": r.travelled_mm,
+             "duration_s": r.duration_s, "summary": _clean(r.summary)} for r in results]
+    arrays["meta_json"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_results(path) -> list:
+    """SweepResult objects back from ``save_results``."""
+    import json
+
+    from .scan_loop import SweepResult
+
+    z = np.load(path)
+    meta = json.loads(bytes(z["meta_json"]).decode())
+    out = []
+    for k, m in enumerate(meta):
+        kw = {name: z[f"{k}/{name}"] for name in PER_FRAME}
+        timing = {key.split("timing_", 1)[1]: z[key] for key in z.files if key.startswith(f"{k}/timing_")}
+        out.append(SweepResult(spec=m["spec"], status=m["status"], stop_reason=m["stop_reason"], timing_ms=timing,
+                               travelled_mm=m["travelled_mm"], duration_s=m["duration_s"], summary=m["summary"], **kw))
+    return out
