@@ -447,15 +447,21 @@ def _supersample_mask(R, t, xs, zs, dx, dz, col_delta, comp_depth, comp_on, cand
 
 
 @njit(parallel=True, fastmath=True, cache=True)
-def _echo_power(re, im, amp, gain_row, noise_amp, noise, ox, oy, out):
-    """|(re, im) * attenuation + electronic noise|^2 * TGC^2 (noise enters
-    before TGC, so it rises with depth). Transcendentals stay in numpy (SIMD)."""
-    H, W = re.shape
+def _echo_power(re3, im3, wrow, amp, gain_row, noise_amp, noise, ox, oy, out):
+    """Blend of the laterally blurred fields (per-row weights: the depth-dependent
+    beam width), times attenuation, plus electronic noise (before TGC, so it
+    rises with depth), squared and times TGC^2. Transcendentals stay in numpy."""
+    n_lv, H, W = re3.shape
     for v in prange(H):
         g2 = gain_row[v] * gain_row[v]
         for u in range(W):
-            x = re[v, u] * amp[v, u]
-            y = im[v, u] * amp[v, u]
+            xr = 0.0
+            xi = 0.0
+            for k in range(n_lv):
+                xr += wrow[v, k] * re3[k, v, u]
+                xi += wrow[v, k] * im3[k, v, u]
+            x = xr * amp[v, u]
+            y = xi * amp[v, u]
             if noise_amp > 0.0:  # a window of a fixed Gaussian table, shifted per frame
                 x += noise_amp * noise[0, (v + oy) % NOISE_TABLE, (u + ox) % NOISE_TABLE]
                 y += noise_amp * noise[1, (v + oy) % NOISE_TABLE, (u + ox) % NOISE_TABLE]
@@ -654,8 +660,9 @@ class Simulator:
             out_re, out_im, out_alpha, out_loss, out_rho, out_inside,
         )
         # columns not coupled to the gel (air under the probe edge) stay black
-        out_re[:, ~coupled] = 0.0
-        out_im[:, ~coupled] = 0.0
+        if not coupled.all():
+            out_re[:, ~coupled] = 0.0
+            out_im[:, ~coupled] = 0.0
 
         # PSF: axial then depth-dependent lateral (blend of three widths)
         if fx.psf:
@@ -666,22 +673,22 @@ class Simulator:
             im = cv2.sepFilter2D(out_im, -1, one, kax, borderType=cv2.BORDER_REFLECT)
             fw = lateral_fwhm_mm(settings.frequency_mhz, z_rows, settings.focus_mm) / 2.355 / dx
             levels = np.array([fw.min(), 0.5 * (fw.min() + fw.max()), fw.max()])
-            blurred = []
-            for s in levels:
+            if levels[2] - levels[0] < 1e-3:
+                levels = levels[:1]
+            re3 = np.empty((len(levels), H, W), np.float32)
+            im3 = np.empty((len(levels), H, W), np.float32)
+            for i, s in enumerate(levels):
                 kl = _gauss_kernel(float(s))
-                blurred.append((cv2.sepFilter2D(re, -1, kl, one, borderType=cv2.BORDER_REFLECT),
-                                cv2.sepFilter2D(im, -1, kl, one, borderType=cv2.BORDER_REFLECT)))
-            if levels[2] - levels[0] < 1e-6:
-                re, im = blurred[0]
-            else:
+                re3[i] = cv2.sepFilter2D(re, -1, kl, one, borderType=cv2.BORDER_REFLECT)
+                im3[i] = cv2.sepFilter2D(im, -1, kl, one, borderType=cv2.BORDER_REFLECT)
+            if len(levels) == 1:
+                wrow = np.ones((H, 1), np.float32)
+            else:  # linear interpolation between the three widths, per row
                 pos = (fw - levels[0]) / (levels[2] - levels[0]) * 2.0
-                w1 = np.clip(1.0 - np.abs(pos - 0.0), 0, 1)[:, None].astype(np.float32)
-                w2 = np.clip(1.0 - np.abs(pos - 1.0), 0, 1)[:, None].astype(np.float32)
-                w3 = np.clip(1.0 - np.abs(pos - 2.0), 0, 1)[:, None].astype(np.float32)
-                re = w1 * blurred[0][0] + w2 * blurred[1][0] + w3 * blurred[2][0]
-                im = w1 * blurred[0][1] + w2 * blurred[1][1] + w3 * blurred[2][1]
+                wrow = np.clip(1.0 - np.abs(pos[:, None] - np.arange(3)[None]), 0, 1).astype(np.float32)
         else:
-            re, im = out_re, out_im
+            re3, im3 = out_re[None], out_im[None]
+            wrow = np.ones((H, 1), np.float32)
 
         # attenuation along each beam, bubbles' and edges' transmission loss, TGC
         f = settings.frequency_mhz
@@ -708,7 +715,7 @@ class Simulator:
         power = np.empty((H, W), np.float32)
         amp = np.exp(np.asarray(att_db, np.float32) * np.float32(np.log(10.0) / 20.0))
         gain_row = np.exp(gain_db[:, 0].astype(np.float32) * np.float32(np.log(10.0) / 20.0))
-        _echo_power(np.ascontiguousarray(re, np.float32), np.ascontiguousarray(im, np.float32), amp, gain_row,
+        _echo_power(re3, im3, np.ascontiguousarray(wrow), amp, gain_row,
                     noise_amp, _NOISE, int(nseed % NOISE_TABLE), int((nseed // NOISE_TABLE) % NOISE_TABLE), power)
         image = power_to_grey(power, settings)
         env = np.sqrt(power) if keep_envelope else None
