@@ -62,6 +62,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--force-n", type=float, default=5.0, help="desired contact force F_d")
     p.add_argument("--lost-timeout-s", type=float, default=1.0, help="end a sweep when the vessel is lost this long")
     p.add_argument("--ring-size", type=int, default=CenterlineParams().ring_size, help="N_R point clouds in the ring buffer")
+    p.add_argument("--points-per-cloud", type=int, default=CenterlineParams().points_per_cloud,
+                   help="boundary points kept per image (evenly along the contour)")
     p.add_argument("--steady-start-s", type=float, default=MetricParams().steady_start_s,
                    help="steady state begins this long after the robot starts moving")
     p.add_argument("--record", default=None, help="MCAP per sweep: all, none or first:N (default: phantom all, else first:5)")
@@ -124,7 +126,8 @@ def run(args) -> int:
                      depth_mm=args.depth_mm, length_mm=length, lost_timeout_s=args.lost_timeout_s, seed=args.seed,
                      record_image_every=args.record_image_every, desired_force_n=args.force_n,
                      normal_source=args.normal_source, renderer=renderer,
-                     centerline=replace(CenterlineParams(), ring_size=args.ring_size),
+                     centerline=replace(CenterlineParams(), ring_size=args.ring_size,
+                                        points_per_cloud=args.points_per_cloud),
                      compression=not args.no_compression and args.protocol != "simulation")
     base = replace(base, **scenario_overrides(args.scenario))
     if args.radius_mm:
@@ -153,7 +156,7 @@ def run(args) -> int:
     config = {"protocol": args.protocol, "scenario": args.scenario, "robot": robot, "segmenter": segmenter,
               "radius_mm": base.radius_mm, "length_mm": length, "latency_ms": base.latency_ms,
               "drop_rate": base.drop_rate, "workers": args.workers, "seed": args.seed, "wall_s": wall,
-              "ring_size": args.ring_size, "renderer": renderer, "desired_force_n": args.force_n, "compression": base.compression}
+              "ring_size": args.ring_size, "points_per_cloud": args.points_per_cloud, "renderer": renderer, "desired_force_n": args.force_n, "compression": base.compression}
     m = write_report(out, robot_res, op_res, MetricParams(steady_start_s=args.steady_start_s), config)
     _print_summary(m, out)
     return 0 if m.get("n_error", 0) == 0 else 1
