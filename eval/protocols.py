@@ -145,7 +145,7 @@ class OperatorPilot:
         self.phase = rng.uniform(0, 2 * np.pi, 3)
         self.offset_perceived = 0.0
         self.moving = False
-        self.t_started = None
+        self.hand = None
 
     def observe(self, cloud_base, centroid_uv, T_base_flange_acq, T_flange_probe, geom, T_meas):
         if cloud_base is not None and self.estimator.push(cloud_base) and self.estimator.buffer.full:
@@ -182,8 +182,14 @@ class OperatorPilot:
         R_out = axis_angle_matrix(z, np.radians(self.tremor_deg) * tremor[0]) @ self.R
         pos = T_meas[:3, 3].copy()
         x_ax, y_ax = R_out[:, 0], R_out[:, 1]
+        if self.hand is None:
+            self.hand = pos.copy()
         if self.moving:
-            pos = pos + y_ax * self.spec.speed_mm_s * self.speed_factor * 0.1  # 0.1 s look-ahead of the hand
+            # the hand advances at the (wandering) speed; the probe is dragged behind it
+            self.hand = self.hand + y_ax * self.spec.speed_mm_s * self.speed_factor * dt
+            lead = float(np.clip(np.dot(self.hand - pos, y_ax), -4.0, 4.0))
+            self.hand = pos + lead * y_ax + (self.hand - pos - np.dot(self.hand - pos, y_ax) * y_ax)
+            pos = pos + lead * y_ax
         off = self.offset_perceived + self.centre_bias
         if abs(off) > self.centring_deadband_mm:
             pos = pos + x_ax * (off - np.sign(off) * self.centring_deadband_mm) * min(1.0, self.centring_gain_per_s * 0.1)
