@@ -103,3 +103,27 @@ def test_fp16_int8_variants_keep_metadata(tmp_path):
         assert {"dice", "dice_change", "latency_ms_median"} <= set(rep[v])
         sm = SegmentationModel(rep[v]["path"], threads=1)
         assert sm.metadata["variant"].startswith(v) and sm.segment(np.zeros((40, 40), np.uint8)).mask.shape == (40, 40)
+
+
+def test_train_export_segment_end_to_end(tmp_path):
+    import json
+
+    from segfix import make_dataset
+
+    from eval.cli import _main as eval_main
+    from train.cli import _main as train_main
+    from usseg.cli_util import run_cli
+
+    data = make_dataset(tmp_path / "d", n=12, size_hw=(48, 48), n_sweeps=3)
+    run = tmp_path / "run"
+    assert run_cli(train_main, ["--data", str(data), "--out", str(run), "--preset", "tiny", "--input-size", "32x32",
+                                "--max-steps", "2", "--no-progress"]) == 0
+    assert run_cli(export_main, ["onnx", "--checkpoint", str(run / "best.pt"), "--out", str(tmp_path / "m.onnx")]) == 0
+    meta = read_metadata(tmp_path / "m.onnx")
+    ck = torch.load(run / "best.pt", weights_only=True)
+    assert meta["data_manifest_hash"] == ck["data_manifest_hash"] and meta["input_hw"] == [32, 32]
+    assert meta["pixel_spacing_mm"] is not None  # from the manifest, per network pixel
+    out = tmp_path / "e.json"
+    assert run_cli(eval_main, ["segment", "--model", str(tmp_path / "m.onnx"), "--data", str(data), "--json", str(out),
+                               "--no-progress", "--threads", "1"]) == 0
+    assert json.loads(out.read_text())["n_images"] == 12
