@@ -147,6 +147,17 @@ def _hash3(ix, iy, iz, seed):
 
 
 @njit(inline="always")
+def _hash3_fast(ix, iy, iz, seedmix):
+    """Cheaper 3-D lattice hash for the speckle field (one multiply in the finaliser)."""
+    h = (np.uint64(ix) * np.uint64(0x9E3779B97F4A7C15)) ^ (np.uint64(iy) * np.uint64(0xC2B2AE3D27D4EB4F)) \
+        ^ (np.uint64(iz) * np.uint64(0x165667B19E3779F9)) ^ seedmix
+    h ^= h >> np.uint64(32)
+    h *= np.uint64(0xD6E8FEB86659FD93)
+    h ^= h >> np.uint64(29)
+    return h
+
+
+@njit(inline="always")
 def _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen):
     """Normalised elliptic radius of q about segment s of vessel v (1 on the lumen
     boundary; vertical axis n1 = probe z made perpendicular to the tangent), the
@@ -173,7 +184,7 @@ def _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, fl
     a = r * (1.0 - flat[v])
     b = r * (1.0 + widen[v])
     rho = math.sqrt((ov / a) ** 2 + oh2 / (b * b))
-    return rho, r, ov / (a * a), math.sqrt(oh2) / (b * b)
+    return rho, r, ov / (a * a), math.sqrt(oh2) / (b * b), t
 
 
 @njit(inline="always")
@@ -189,22 +200,26 @@ def _vessel_rho(qx, qy, qz, v, hint, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_
         best_s = lo
         best = 1e30
         for s in range(lo, hi):
-            rho, r, gv, gh = _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
+            rho, r, gv, gh, t = _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
             if rho < best:
                 best = rho
                 best_s = s
-        rho, r, gv, gh = _seg_rho(qx, qy, qz, best_s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
+        rho, r, gv, gh, t = _seg_rho(qx, qy, qz, best_s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
         return rho, r, gv, gh, best_s
     s = hint
-    rho, r, gv, gh = _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
-    for step in (-1, 1):
-        while lo <= s + step < hi:
-            rho2, r2, gv2, gh2 = _seg_rho(qx, qy, qz, s + step, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
-            if rho2 < rho:
-                s += step
-                rho, r, gv, gh = rho2, r2, gv2, gh2
-            else:
+    rho, r, gv, gh, t = _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
+    # the foot of the perpendicular inside a segment is a local minimum; only a
+    # clamped end can hand over to the neighbouring segment
+    step = -1 if t <= 0.0 else (1 if t >= 1.0 else 0)
+    while step != 0 and lo <= s + step < hi:
+        rho2, r2, gv2, gh2, t2 = _seg_rho(qx, qy, qz, s + step, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
+        if rho2 < rho:
+            s += step
+            rho, r, gv, gh, t = rho2, r2, gv2, gh2, t2
+            if not ((step < 0 and t <= 0.0) or (step > 0 and t >= 1.0)):
                 break
+        else:
+            break
     return rho, r, gv, gh, s
 
 
@@ -232,6 +247,7 @@ def _render_kernel(
     inv_clump = 1.0 / clump_cell
     n_el = elev_w.shape[2]
     inv_el = 1.0 / el_step
+    seedmix = _mix(np.uint64(seed) * np.uint64(0x27D4EB2F165667C5) + np.uint64(1))
     for v in prange(H):
         zpd = z0 + v * dz  # deformed probe-frame depth
         hints = np.full(MAX_VESSELS, -1, np.int64)
@@ -351,28 +367,32 @@ def _render_kernel(
                 b = int(frac * N_FRAC)
                 if b >= N_FRAC:
                     b = N_FRAC - 1
+                # half-cell offset: sample positions (multiples of el_step) never sit on a cell edge
+                if n_el == 1:
+                    o0 = 0.0
+                else:
+                    o0 = (-((n_el - 1) // 2) - frac) * el_step
+                px = (qx + o0 * ex) * inv_lat + 0.5
+                py = (qy + o0 * ey) * inv_lat + 0.5
+                pz = (qz + o0 * ez) * inv_lat + 0.5
+                stx = el_step * ex * inv_lat
+                sty = el_step * ey * inv_lat
+                stz = el_step * ez * inv_lat
+                wsum = 0.0
                 for j in range(n_el):
-                    if n_el == 1:
-                        oj = 0.0
-                        wj = 1.0
-                    else:
-                        oj = (j - (n_el - 1) // 2 - frac) * el_step
-                        wj = elev_w[v, b, j]
-                    h = _hash3(
-                        # half-cell offset: sample positions (multiples of el_step) never sit on a cell edge
-                        np.int64(math.floor((qx + oj * ex) * inv_lat + 0.5)),
-                        np.int64(math.floor((qy + oj * ey) * inv_lat + 0.5)),
-                        np.int64(math.floor((qz + oj * ez) * inv_lat + 0.5)),
-                        seed,
-                    )
-                    u1 = (h & np.uint64(0xFFFF)) / 65536.0
-                    u2 = ((h >> np.uint64(16)) & np.uint64(0xFFFF)) / 65536.0
-                    u3 = ((h >> np.uint64(32)) & np.uint64(0xFFFF)) / 65536.0
-                    u4 = (h >> np.uint64(48)) / 65536.0
-                    sre += wj * (u1 + u2 - 1.0)
-                    sim += wj * (u3 + u4 - 1.0)
-                sre *= 1.7320508  # var(u1+u2-1) = 1/6 -> unit complex variance
-                sim *= 1.7320508
+                    wj = 1.0 if n_el == 1 else elev_w[v, b, j]
+                    h = _hash3_fast(np.int64(math.floor(px)), np.int64(math.floor(py)), np.int64(math.floor(pz)), seedmix)
+                    # sums of two 16-bit uniforms: triangular, zero mean (close to Gaussian
+                    # after the slice and PSF sums)
+                    sre += wj * np.float64((h & np.uint64(0xFFFF)) + ((h >> np.uint64(16)) & np.uint64(0xFFFF)))
+                    sim += wj * np.float64(((h >> np.uint64(32)) & np.uint64(0xFFFF)) + (h >> np.uint64(48)))
+                    wsum += wj
+                    px += stx
+                    py += sty
+                    pz += stz
+                # remove the mean (65535 per unit weight); var of each sum is 2 * 65536^2 / 12
+                sre = (sre - 65535.0 * wsum) * (1.7320508 / 65536.0)
+                sim = (sim - 65535.0 * wsum) * (1.7320508 / 65536.0)
             else:
                 sre = 1.0
             if zpd < 1.2:  # lens / coupling-gel ring-down: bright near-field band
