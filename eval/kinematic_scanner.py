@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from usseg.geometry import invert_transform, make_transform
+from usseg.geometry import invert_transform, make_transform, so3_exp as _so3_exp, so3_log as _so3_log
 
 
 def _eye4() -> tuple:
@@ -177,27 +177,3 @@ class KinematicScanner:
     def wrench(self) -> np.ndarray:
         """Tissue wrench on the probe in the probe frame (N, Nm): pushes back along -z_p."""
         return np.array([0.0, 0.0, -self.contact_force_n(), 0.0, 0.0, 0.0])
-
-
-def _so3_log(R: np.ndarray) -> np.ndarray:
-    c = min(1.0, max(-1.0, 0.5 * (np.trace(R) - 1.0)))
-    th = np.arccos(c)
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if th < 1e-9:
-        return 0.5 * v
-    if np.pi - th < 1e-6:
-        # axis from the symmetric part
-        M = 0.5 * (R + np.eye(3))
-        k = int(np.argmax(np.diag(M)))
-        ax = M[:, k] / np.sqrt(max(M[k, k], 1e-12))
-        return th * ax / np.linalg.norm(ax)
-    return th / (2.0 * np.sin(th)) * v
-
-
-def _so3_exp(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)

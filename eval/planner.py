@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from usseg.geometry import invert_transform, make_transform, normalize, pixels_to_base_mm, probe_rotation
+from usseg.geometry import invert_transform, make_transform, normalize, pixels_to_base_mm, probe_rotation, so3_exp, so3_log
 
 
 @dataclass(frozen=True)
@@ -165,20 +165,9 @@ def T_phantom_probe(T_base_phantom: np.ndarray, T_base_probe: np.ndarray) -> np.
 
 
 def _so3_log(R: np.ndarray) -> np.ndarray:
-    c = min(1.0, max(-1.0, 0.5 * (np.trace(R) - 1.0)))
-    th = np.arccos(c)
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if th < 1e-9:
-        return 0.5 * v
-    if np.pi - th < 1e-6:
-        return np.zeros(3)  # half turn: no meaningful small correction
-    return th / (2.0 * np.sin(th)) * v
+    """Rotation vector of a small correction; a half turn gives no meaningful one."""
+    w = so3_log(R)
+    return np.zeros(3) if np.linalg.norm(w) > np.pi - 1e-6 else w
 
 
-def _so3_exp(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+_so3_exp = so3_exp

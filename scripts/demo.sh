@@ -20,7 +20,7 @@ usseg-train --data "$OUT/data" --out "$OUT/run" --preset realtime --max-minutes 
 echo "== 3/4 export to ONNX (self-verified against PyTorch)"
 usseg-export onnx --checkpoint "$OUT/run/best.pt" --out "$OUT/model.onnx"
 echo "== 4/4 closed-loop phantom scans with the model in the loop"
-usseg-eval closed-loop --model "$OUT/model.onnx" --protocol phantom --initial-error-deg 0,45 \
-    --repeats "$REPEATS" --length-mm "$LENGTH" --workers "$WORKERS" --seed 0 --out "$OUT/closed_loop"
+usseg-eval closed-loop --model "$OUT/model.onnx" --protocol phantom --initial-error-deg 0,30 \
+    --repeats "$REPEATS" --length-mm "$LENGTH" --steady-start-s 2 --workers "$WORKERS" --seed 0 --out "$OUT/closed_loop"
 echo
 echo "report folder: $OUT/closed_loop (metrics.json, plots, MCAP recordings); training curves: $OUT/run"
