@@ -384,8 +384,9 @@ def _render_kernel(
                     h = _hash3_fast(np.int64(math.floor(px)), np.int64(math.floor(py)), np.int64(math.floor(pz)), seedmix)
                     # sums of two 16-bit uniforms: triangular, zero mean (close to Gaussian
                     # after the slice and PSF sums)
-                    sre += wj * np.float64((h & np.uint64(0xFFFF)) + ((h >> np.uint64(16)) & np.uint64(0xFFFF)))
-                    sim += wj * np.float64(((h >> np.uint64(32)) & np.uint64(0xFFFF)) + (h >> np.uint64(48)))
+                    hs = np.int64(h >> np.uint64(1))  # signed arithmetic converts to float cheaply
+                    sre += wj * np.float64((hs & 0xFFFF) + ((hs >> 16) & 0xFFFF))
+                    sim += wj * np.float64(((hs >> 32) & 0xFFFF) + ((hs >> 47) & 0xFFFF))
                     wsum += wj
                     px += stx
                     py += sty
