@@ -321,7 +321,7 @@ def run(cfg: SimConfig, out: Path, workers: int = 1, shard: tuple[int, int] = (1
     bar = tqdm(total=total, desc=f"simulate {out.name}" + (f" shard {k}/{n_sh}" if n_sh > 1 else ""), unit="frame",
                disable=not progress, file=sys.stderr)
     if workers > 1 and len(jobs) > 1:
-        ctx = mp.get_context("spawn" if sys.platform == "darwin" else "fork")
+        ctx = mp.get_context("spawn")  # fork-safe with numba's OpenMP layer
         with ctx.Pool(workers) as pool:
             for res in pool.imap_unordered(_worker, jobs):
                 rows.extend(r for r, _ in res)

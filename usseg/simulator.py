@@ -37,17 +37,13 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
-import os
-
 import cv2
-import numba
 import numpy as np
 from numba import njit, prange
 
-# GNU OpenMP aborts a forked child that runs parallel code; the workqueue layer
-# is fork-safe, and usseg only launches parallel kernels from one thread.
-if os.environ.get("NUMBA_THREADING_LAYER") is None:
-    numba.config.THREADING_LAYER = "workqueue"
+# numba picks its threading layer (TBB, then OpenMP, then workqueue); OpenMP is
+# 1.6x faster than workqueue here. GNU OpenMP aborts a *forked* child of a process
+# that already ran parallel code, so usseg's process pools use "spawn".
 
 from .geometry import ImageGeometry, invert_transform
 from .phantom import CylinderSurface, Phantom
