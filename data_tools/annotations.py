@@ -117,17 +117,22 @@ def mask_to_ellipses(mask01: np.ndarray) -> list[tuple[float, float, float, floa
 
 # ---------------------------------------------------------------- RLE
 
-def cvat_rle_decode(counts: list[int], width: int, height: int) -> np.ndarray:
-    flat = np.zeros(width * height, np.uint8)
+def _unruns(counts, size: int, what: str) -> np.ndarray:
+    """Alternating background/foreground run lengths -> flat 0/1 array of ``size``."""
+    flat = np.zeros(size, np.uint8)
     pos, val = 0, 0
     for n in counts:
         if val:
             flat[pos : pos + n] = 1
         pos += n
         val ^= 1
-    if pos != width * height:
-        raise ValueError(f"mask rle covers {pos} pixels, box has {width * height}")
-    return flat.reshape(height, width)
+    if pos != size:
+        raise ValueError(f"{what} covers {pos} pixels, expected {size}")
+    return flat
+
+
+def cvat_rle_decode(counts: list[int], width: int, height: int) -> np.ndarray:
+    return _unruns(counts, width * height, f"mask rle of a {width}x{height} box").reshape(height, width)
 
 
 def _runs(flat: np.ndarray) -> list[int]:
@@ -159,16 +164,7 @@ def coco_rle_decode(rle: dict) -> np.ndarray:
     counts = rle["counts"]
     if isinstance(counts, str):
         counts = rle_from_string(counts)
-    flat = np.zeros(h * w, np.uint8)
-    pos, val = 0, 0
-    for n in counts:
-        if val:
-            flat[pos : pos + n] = 1
-        pos += n
-        val ^= 1
-    if pos != h * w:
-        raise ValueError(f"RLE covers {pos} pixels, size {w}x{h} has {h * w}")
-    return flat.reshape((h, w), order="F")
+    return _unruns(counts, h * w, f"RLE of size {w}x{h}").reshape((h, w), order="F")
 
 
 def rle_to_string(counts: list[int]) -> str:
