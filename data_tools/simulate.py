@@ -86,8 +86,6 @@ def check_config(cfg: SimConfig) -> None:
     """Reject impossible settings up front, with what to change."""
     if cfg.n <= 0:
         raise UsageError(f"--n {cfg.n}: must be at least 1")
-    for lo_name, val in (("frequency", cfg.frequency_mhz), ("dynamic range", cfg.dynamic_range_db), ("depth", cfg.depth_mm)):
-        pass
     corners = [
         AcquisitionSettings(frequency_mhz=f, dynamic_range_db=d, depth_mm=z, focus_mm=fc, gain_db=g)
         for f in cfg.frequency_mhz for d in cfg.dynamic_range_db for z in cfg.depth_mm
@@ -181,7 +179,7 @@ def plan_sweep(cfg: SimConfig, sweep: int):
         x = lat[i] + (rng.choice([-1, 1]) * rng.uniform(radius + 20, radius + 26) if absent[i] else 0.0)
         if vessels:
             # follow the (possibly curved) vessel laterally
-            d, s, r, tan = vessels[0].closest(np.array([[x, y[i], vessels[0].points[0, 2]]]))
+            _, s, _, _ = vessels[0].closest(np.array([[x, y[i], vessels[0].points[0, 2]]]))
             x = x + (vessels[0].point_at(float(s[0]))[0] if not absent[i] else 0.0)
         # probe upright on the local surface normal, yawed off the vessel, rocked
         n_out = surface.normal(x, y[i])
