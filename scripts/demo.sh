@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The main job on a small default: simulate -> train -> export -> closed-loop evaluation.
-# Sizes can be raised through the environment (defaults take ~10-15 min on a 2-core laptop):
+# Sizes can be raised through the environment (defaults take ~5 min on an idle 2-core machine):
 #   DEMO_FRAMES (600) DEMO_TRAIN_MIN (4) DEMO_REPEATS (1) DEMO_LENGTH_MM (40) DEMO_WORKERS (2)
 set -euo pipefail
 cd "$(dirname "$0")/.."
