@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from usseg.geometry import make_transform
+
 from .contact import ContactParams, SurfaceContact
 from .iiwa14 import JOINT_LIMITS_DEG, ArmModelParams, load_model, perturbed_params
 from ._kernels import interpolate_kernel, monitor_kernel
@@ -380,19 +382,13 @@ class ImpedanceScanner:
         """MEASURED T_base_probe (mm) from the plant's joint positions."""
         self._require_ready()
         x, R = self._plant_site(self._sid)
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = x * 1e3
-        return T
+        return make_transform(R, x * 1e3)
 
     def T_base_flange_mm(self) -> np.ndarray:
         """MEASURED T_base_flange (mm), the robot-side term of the calibration chain (Eq. 2)."""
         self._require_ready()
         x, R = self._plant_site(self._fid)
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = x * 1e3
-        return T
+        return make_transform(R, x * 1e3)
 
     def setpoint_mm(self) -> np.ndarray:
         """The interpolated set-point the controller is tracking now (mm)."""
