@@ -137,6 +137,21 @@ def test_mask_is_the_exact_cross_section(radius):
         assert width_mm == pytest.approx(2 * radius / np.cos(np.radians(tilt)), abs=2 * G.spacing_x_mm)
 
 
+def test_aneurysm_cross_sections_follow_the_radius_profile():
+    """A radius changing along the vessel is rendered circle by circle: the area at every
+    position matches the radius there (a closest-segment search by rho instead of distance
+    once dropped whole frames next to the bulge and widened it)."""
+    v = Vessel.straight((0, -100, -24.0), (0, 100, -24.0), 7.5, n_points=401).with_aneurysm(0.5, 20.0, 2.0)
+    sim = Simulator(Phantom(vessels=(v,), tissue=HOMO, seed=2))
+    px = G.spacing_x_mm * G.spacing_z_mm
+    for y in (-31.0, -19.0, -16.0, -5.0, 0.0, 8.0):
+        T = make_transform(probe_rotation([0, 1, 0], [0, 0, -1]), np.array([0.0, y, 0.0]))
+        r = float(np.interp(y + 100.0, v.arclength_mm, v.radii))
+        analytic = np.pi * r * r / px
+        area = sim.render(T, ST, indentation_mm=0.0).mask.sum()
+        assert abs(area - analytic) / analytic < 0.01, (y, r, area, analytic)
+
+
 def test_probe_force_flattens_the_vessel():
     sim = Simulator(vessel_scene(7.5, depth=18.0))
     ratios = []

@@ -157,7 +157,8 @@ def _hash3_fast(ix, iy, iz, seedmix):
 def _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen):
     """Normalised elliptic radius of q about segment s of vessel v (1 on the lumen
     boundary; vertical axis n1 = probe z made perpendicular to the tangent), the
-    local radius and the ellipse-gradient components (for wall normals)."""
+    local radius, the ellipse-gradient components (for wall normals), the
+    position along the segment and the squared distance to it."""
     ax = seg_a[s, 0]
     ay = seg_a[s, 1]
     az = seg_a[s, 2]
@@ -180,14 +181,18 @@ def _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, fl
     a = r * (1.0 - flat[v])
     b = r * (1.0 + widen[v])
     rho = math.sqrt((ov / a) ** 2 + oh2 / (b * b))
-    return rho, r, ov / (a * a), math.sqrt(oh2) / (b * b), t
+    return rho, r, ov / (a * a), math.sqrt(oh2) / (b * b), t, ox * ox + oy * oy + oz * oz
 
 
 @njit(inline="always")
 def _vessel_rho(qx, qy, qz, v, hint, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, seg_lo, seg_hi, flat, widen):
-    """Closest-segment rho of vessel v. With hint < 0 all near segments are
-    searched; otherwise the search walks along the polyline from ``hint`` while
-    it improves (neighbouring pixels share their closest segment)."""
+    """rho of vessel v about its closest segment (Euclidean distance to the
+    centreline: the cross-section radius is the one at the foot point, so a
+    radius that changes along the vessel, an aneurysm, is rendered circle by
+    circle). With hint < 0 all near segments are searched; otherwise the search
+    walks along the polyline from ``hint`` while the distance shrinks
+    (neighbouring pixels share their closest segment). Comparing rho instead
+    of the distance would stop at false minima where the radius changes."""
     lo = seg_lo[v]
     hi = seg_hi[v]
     if hi <= lo:
@@ -196,22 +201,23 @@ def _vessel_rho(qx, qy, qz, v, hint, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_
         best_s = lo
         best = 1e30
         for s in range(lo, hi):
-            rho, r, gv, gh, t = _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
-            if rho < best:
-                best = rho
+            rho, r, gv, gh, t, d2 = _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
+            if d2 < best:
+                best = d2
                 best_s = s
-        rho, r, gv, gh, t = _seg_rho(qx, qy, qz, best_s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
+        rho, r, gv, gh, t, d2 = _seg_rho(qx, qy, qz, best_s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
         return rho, r, gv, gh, best_s
     s = hint
-    rho, r, gv, gh, t = _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
+    rho, r, gv, gh, t, d2 = _seg_rho(qx, qy, qz, s, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
     # the foot of the perpendicular inside a segment is a local minimum; only a
     # clamped end can hand over to the neighbouring segment
     step = -1 if t <= 0.0 else (1 if t >= 1.0 else 0)
     while step != 0 and lo <= s + step < hi:
-        rho2, r2, gv2, gh2, t2 = _seg_rho(qx, qy, qz, s + step, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1, flat, widen)
-        if rho2 < rho:
+        rho2, r2, gv2, gh2, t2, e2 = _seg_rho(qx, qy, qz, s + step, v, seg_a, seg_d, seg_il2, seg_n1, seg_r0, seg_r1,
+                                              flat, widen)
+        if e2 < d2:
             s += step
-            rho, r, gv, gh, t = rho2, r2, gv2, gh2, t2
+            rho, r, gv, gh, t, d2 = rho2, r2, gv2, gh2, t2, e2
             if not ((step < 0 and t <= 0.0) or (step > 0 and t >= 1.0)):
                 break
         else:
