@@ -60,6 +60,16 @@ class CenterlineParams:
     # the buffer. Measured on the aneurysm scenario it made the tilt worse (max e_or 57 vs
     # 33 deg), so the default is Eq. 6 exactly (one r in both steps).
     per_cloud_radius: bool = False
+    # Compression-compensated radius (an addition to the paper): probe force
+    # flattens the lumen into an ellipse (vertical semi-axis r(1 - c), lateral
+    # r(1 + k c) in plane strain), and Eq. 6's cylinder radius follows the
+    # flattened lumen: the paper's phantom radii were 0.8 mm low (median).
+    # With the compression axis known (the probe / surface normal), an ellipse
+    # is fitted to the distances from the axis and the undeformed radius is
+    # (a_lateral + k b_vertical) / (1 + k). k = 0.5: incompressible tissue
+    # in plane strain (the usseg simulator's model; robot_sim_anchors 5.3).
+    # 0 disables it (the reported radius is then Eq. 6's r_v).
+    lateral_bulge_ratio: float = 0.5
 
     def validate(self) -> "CenterlineParams":
         if self.ring_size < 1:
@@ -68,6 +78,8 @@ class CenterlineParams:
             raise ValueError(f"radius bounds r_low_mm={self.r_low_mm}, r_high_mm={self.r_high_mm}: need 0 < r_l < r_h")
         if self.mu < 0 or self.lambda1 < 0 or self.lambda2 < 0:
             raise ValueError("mu, lambda1 and lambda2 must be >= 0")
+        if self.lateral_bulge_ratio < 0:
+            raise ValueError(f"lateral_bulge_ratio={self.lateral_bulge_ratio}: must be >= 0 (0: no compensation)")
         return self
 
 
@@ -136,6 +148,13 @@ class CenterlineFit:
     n_clouds: int
     n_evals: int = 0
     spread_mm: float = 0.0
+    # undeformed radius from the flattened cross-section (== radius_mm without a compression axis)
+    radius_undeformed_mm: float = float("nan")
+    semi_axes_mm: tuple[float, float] = (float("nan"), float("nan"))  # (lateral, along the compression axis)
+
+    def __post_init__(self):
+        if not np.isfinite(self.radius_undeformed_mm):
+            self.radius_undeformed_mm = self.radius_mm
 
 
 def _cross3(a, b) -> np.ndarray:
@@ -173,8 +192,9 @@ class CenterlineEstimator:
     """Ring buffer + Eq. 6 solver, carrying the previous solution (n', r')."""
 
     def __init__(self, params: CenterlineParams = CenterlineParams(), initial_direction=(0.0, 1.0, 0.0),
-                 initial_radius_mm: float | None = None):
+                 initial_radius_mm: float | None = None, compression_axis=None):
         self.params = params.validate()
+        self.compression_axis = None if compression_axis is None else normalize(compression_axis)
         self.buffer = RingBuffer(params.ring_size)
         self.direction = normalize(initial_direction)
         self.radius_mm = float(initial_radius_mm) if initial_radius_mm else None
@@ -196,7 +216,7 @@ class CenterlineEstimator:
         clouds = self.buffer.clouds
         if not clouds:
             return None
-        fit = fit_centerline(clouds, self.direction, self.radius_mm, self.params)
+        fit = fit_centerline(clouds, self.direction, self.radius_mm, self.params, self.compression_axis)
         self.direction = fit.direction
         self.radius_mm = fit.radius_mm
         self.last = fit
@@ -204,8 +224,12 @@ class CenterlineEstimator:
 
 
 def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
-                   params: CenterlineParams = CenterlineParams()) -> CenterlineFit:
-    """Tick-tock SQP on Eq. 6 for the given clouds (oldest first)."""
+                   params: CenterlineParams = CenterlineParams(), compression_axis=None) -> CenterlineFit:
+    """Tick-tock SQP on Eq. 6 for the given clouds (oldest first).
+
+    With ``compression_axis`` (unit, base frame: the direction the probe
+    presses) the fit also gives the flattened lumen's semi-axes and the
+    undeformed radius (``CenterlineParams.lateral_bulge_ratio``)."""
     p = params
     P = spread_clouds(clouds, p.mu)
     C = P.mean(axis=0)
@@ -248,11 +272,49 @@ def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
     if n @ basis[2] < 0:
         n = -n
     cost = 0.5 * float(((d - r) ** 2).mean()) + 0.5 * eps**2
+    r_und, axes = r, (float("nan"), float("nan"))
+    if compression_axis is not None and p.lateral_bulge_ratio > 0:
+        axes = cross_section_semi_axes(W, n, compression_axis)
+        if np.all(np.isfinite(axes)):
+            k = p.lateral_bulge_ratio
+            r_und = float(np.clip((axes[0] + k * axes[1]) / (1.0 + k), p.r_low_mm, p.r_high_mm + eps))
     return CenterlineFit(
         direction=n, centroid_mm=clouds[-1].mean(axis=0), radius_mm=r, radius_mean_mm=float(d.mean()),
         eps_mm=eps, cost=cost, degenerate=bool(degenerate), n_points=len(P), n_clouds=len(clouds),
-        n_evals=evals, spread_mm=spread,
+        n_evals=evals, spread_mm=spread, radius_undeformed_mm=r_und, semi_axes_mm=axes,
     )
+
+
+def cross_section_semi_axes(W: np.ndarray, n: np.ndarray, compression_axis) -> tuple[float, float]:
+    """Semi-axes (lateral, along ``compression_axis``) of the lumen around the axis (C, n).
+
+    W: points relative to a point on the axis. The points' distances d and
+    angles phi about the axis (phi = 0 lateral) satisfy, for a centred
+    ellipse, 1 / d^2 = cos^2(phi) / a^2 + sin^2(phi) / b^2: linear least
+    squares in (1/a^2, 1/b^2). NaN when the compression axis is (nearly)
+    along the vessel or the points do not span both directions.
+    """
+    n = normalize(n)
+    v = np.asarray(compression_axis, float)
+    v = v - (v @ n) * n
+    if np.linalg.norm(v) < 0.3:
+        return float("nan"), float("nan")
+    v = normalize(v)
+    h = _cross3(n, v)
+    q = W - np.outer(W @ n, n)
+    x, z = q @ h, q @ v
+    d2 = x * x + z * z
+    ok = d2 > 1e-9
+    if ok.sum() < 6:
+        return float("nan"), float("nan")
+    c2, s2 = x[ok] ** 2 / d2[ok], z[ok] ** 2 / d2[ok]
+    A = np.stack([c2, s2], axis=1)
+    if min(c2.sum(), s2.sum()) < 0.1 * ok.sum():  # one direction barely sampled (a vessel cut by the image edge)
+        return float("nan"), float("nan")
+    coef, *_ = np.linalg.lstsq(A, 1.0 / d2[ok], rcond=None)
+    if np.any(coef <= 0):
+        return float("nan"), float("nan")
+    return float(1.0 / np.sqrt(coef[0])), float(1.0 / np.sqrt(coef[1]))
 
 
 def _direction_obj_rebased(x, W, r, basis_prev, basis_cur, lambda1, groups=None):

@@ -36,6 +36,7 @@ ERROR_KEYS = {  # metrics.json key -> SweepResult attribute
     "e_ce_mm": "e_ce_mm",
     "e_ra_mm": "e_ra_mm",
     "e_ra_deformed_mm": "e_ra_deformed_mm",
+    "e_ra_eq6_mm": "e_ra_eq6_mm",
 }
 TIME_KEYS = {"t_or_s": ("e_or_rea_deg", "or_threshold_deg"), "t_ce_s": ("e_ce_mm", "ce_threshold_mm"),
              "t_ra_s": ("e_ra_mm", "ra_threshold_mm")}

@@ -136,7 +136,8 @@ class OperatorPilot:
         self.R_bp = T_base_phantom[:3, :3]
         self.T_phantom_base = np.linalg.inv(T_base_phantom)
         self.vessel = phantom.targets[0]
-        self.estimator = CenterlineEstimator(spec.centerline, initial_direction=T_start_base[:3, 1])
+        self.estimator = CenterlineEstimator(spec.centerline, initial_direction=T_start_base[:3, 1],
+                                             compression_axis=self.n_s)
         self.fit = None
         self.R = T_start_base[:3, :3].copy()
         self.heading_bias = 0.0

@@ -214,7 +214,7 @@ def _save(fig, path) -> None:
 
 
 PER_FRAME = ("t_s", "e_or_rea_deg", "e_or_com_deg", "e_ce_mm", "e_ce_seg_mm", "e_ra_mm", "e_ra_deformed_mm",
-             "radius_est_mm", "radius_true_mm", "force_n", "lost", "degenerate")
+             "e_ra_eq6_mm", "radius_est_mm", "radius_true_mm", "force_n", "lost", "degenerate")
 
 
 def save_results(path, results) -> None:
@@ -249,7 +249,8 @@ def load_results(path) -> list:
     meta = json.loads(bytes(z["meta_json"]).decode())
     out = []
     for k, m in enumerate(meta):
-        kw = {name: z[f"{k}/{name}"] for name in PER_FRAME}
+        n = len(z[f"{k}/t_s"])  # files from before a field existed get NaN for it
+        kw = {name: z[f"{k}/{name}"] if f"{k}/{name}" in z.files else np.full(n, np.nan) for name in PER_FRAME}
         timing = {key.split("timing_", 1)[1]: z[key] for key in z.files if key.startswith(f"{k}/timing_")}
         out.append(SweepResult(spec=m["spec"], status=m["status"], stop_reason=m["stop_reason"], timing_ms=timing,
                                travelled_mm=m["travelled_mm"], duration_s=m["duration_s"], summary=m["summary"], **kw))

@@ -81,7 +81,8 @@ class SweepResult:
     e_ce_mm: np.ndarray  # true target centroid vs image centre (signed)
     e_ce_seg_mm: np.ndarray  # segmented centroid vs image centre (what the loop sees)
     e_ra_mm: np.ndarray  # estimated minus true (undeformed) radius (signed), as the paper scores it
-    e_ra_deformed_mm: np.ndarray  # estimated minus the compressed lumen's equivalent radius in the image
+    e_ra_deformed_mm: np.ndarray  # Eq. 6's r_v minus the compressed lumen's equivalent radius in the image
+    e_ra_eq6_mm: np.ndarray  # Eq. 6's r_v (no compression compensation) minus the true undeformed radius
     radius_est_mm: np.ndarray
     radius_true_mm: np.ndarray
     force_n: np.ndarray
@@ -194,7 +195,9 @@ class RobotPilot:
     """The paper's controller: ring buffer -> Eq. 6 -> pose (Sec. IV-C/D)."""
 
     def __init__(self, spec: SweepSpec, T_start_base: np.ndarray, surface_normal_base: np.ndarray):
-        self.estimator = CenterlineEstimator(spec.centerline, initial_direction=T_start_base[:3, 1])
+        # the probe presses along the surface normal: the lumen flattens along it
+        self.estimator = CenterlineEstimator(spec.centerline, initial_direction=T_start_base[:3, 1],
+                                             compression_axis=surface_normal_base)
         self.planner = PosePlanner(replace(spec.planner, speed_mm_s=spec.speed_mm_s), surface_normal_base, T_start_base)
         self.fit = None
         self.drives = True
@@ -302,13 +305,13 @@ class _Log:
         self.t_end = 0.0
 
     def result(self, spec, status, reason, wall_s):
-        keys = ["t", "e_or_rea", "e_or_com", "e_ce", "e_ce_seg", "e_ra", "e_ra_def", "r_est", "r_true", "force", "lost",
-                "degenerate"]
+        keys = ["t", "e_or_rea", "e_or_com", "e_ce", "e_ce_seg", "e_ra", "e_ra_def", "e_ra_eq6", "r_est", "r_true",
+                "force", "lost", "degenerate"]
         arr = {k: np.array([r[k] for r in self.rows], dtype=float) if self.rows else np.zeros(0) for k in keys}
         return SweepResult(
             spec=_spec_dict(spec), status=status, stop_reason=reason, t_s=arr["t"], e_or_rea_deg=arr["e_or_rea"],
             e_or_com_deg=arr["e_or_com"], e_ce_mm=arr["e_ce"], e_ce_seg_mm=arr["e_ce_seg"], e_ra_mm=arr["e_ra"],
-            e_ra_deformed_mm=arr["e_ra_def"],
+            e_ra_deformed_mm=arr["e_ra_def"], e_ra_eq6_mm=arr["e_ra_eq6"],
             radius_est_mm=arr["r_est"], radius_true_mm=arr["r_true"], force_n=arr["force"],
             lost=arr["lost"].astype(bool), degenerate=arr["degenerate"].astype(bool),
             timing_ms={k: np.array(v) for k, v in self.timing.items()}, travelled_mm=float(self.travelled),
@@ -419,9 +422,10 @@ def _loop(spec, phantom, simulator, segmenter, sc, pilot, T_base_phantom, settin
                 "e_or_com": angle_between_lines_deg(fit.direction, R_bp @ gt["tangent"]) if fit is not None else np.nan,
                 "e_ce": gt["e_ce"],
                 "e_ce_seg": (last_seg_u - u_mid) * geom.spacing_x_mm,
-                "e_ra": (fit.radius_mm - gt["radius"]) if fit is not None else np.nan,
+                "e_ra": (fit.radius_undeformed_mm - gt["radius"]) if fit is not None else np.nan,
                 "e_ra_def": (fit.radius_mm - r_def) if fit is not None else np.nan,
-                "r_est": fit.radius_mm if fit is not None else np.nan,
+                "e_ra_eq6": (fit.radius_mm - gt["radius"]) if fit is not None else np.nan,
+                "r_est": fit.radius_undeformed_mm if fit is not None else np.nan,
                 "r_true": gt["radius"],
                 "force": sc.contact_force_n(),
                 "lost": float(lost_now),

@@ -128,3 +128,43 @@ def test_stabilisation_does_not_bias_the_steady_state():
     assert abs(m["bias_angle_deg"]) < 0.05
     assert abs(m["bias_radius_mm"]) < 0.01
     assert m["stabilised"]["angle_deg_mean"] < 1.0
+
+
+def _flattened_slices(axis, r, c, k_bulge, s_list, rng, noise_mm=0.15, n=64):
+    """Cross-sections of a tube flattened along z: lateral r(1 + k c), vertical r(1 - c)."""
+    a = normalize(axis)
+    v = normalize(np.array([0.0, 0.0, 1.0]) - a[2] * a)
+    h = np.cross(a, v)
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    out = []
+    for s in s_list:
+        pts = (s * a + r * (1 + k_bulge * c) * np.cos(phi)[:, None] * h + r * (1 - c) * np.sin(phi)[:, None] * v)
+        out.append(pts + rng.normal(0, noise_mm, pts.shape))
+    return out
+
+
+def test_compression_compensated_radius_recovers_the_undeformed_tube():
+    """25 % flattening (what 5 N does to the phantom tube): Eq. 6 alone reads the squashed lumen
+    ~0.4 mm small; the ellipse fit about the compression axis gives back 7.5 mm."""
+    rng = np.random.default_rng(4)
+    axis = _tilted_axis(12.0, 0.0)
+    est = CenterlineEstimator(CenterlineParams(), initial_direction=axis, compression_axis=[0, 0, 1])
+    for kk in range(40):
+        est.push(_flattened_slices(axis, 7.5, 0.25, 0.5, [0.2 * kk], rng)[0])
+        if est.buffer.full:
+            fit = est.update()
+    lat, vert = fit.semi_axes_mm
+    assert abs(lat - 7.5 * 1.125) < 0.1 and abs(vert - 7.5 * 0.75) < 0.1
+    assert abs(fit.radius_undeformed_mm - 7.5) < 0.1
+    assert fit.radius_mm < 7.5 - 0.3  # the paper's estimate is biased by the flattening
+    # a round tube is left alone, and without a compression axis the radius is Eq. 6's
+    est2 = CenterlineEstimator(CenterlineParams(), initial_direction=axis, compression_axis=[0, 0, 1])
+    est3 = CenterlineEstimator(CenterlineParams(), initial_direction=axis)
+    for kk in range(40):
+        c = _flattened_slices(axis, 6.0, 0.0, 0.5, [0.2 * kk], rng)[0]
+        est2.push(c)
+        est3.push(c)
+        if est2.buffer.full:
+            f2, f3 = est2.update(), est3.update()
+    assert abs(f2.radius_undeformed_mm - 6.0) < 0.1
+    assert f3.radius_undeformed_mm == f3.radius_mm
