@@ -107,6 +107,8 @@ def check_config(cfg: SimConfig) -> None:
             )
     if not (0 <= cfg.no_vessel_rate <= 1):
         raise UsageError("--no-vessel-rate must be within 0..1")
+    if not (0 <= cfg.distractor_rate <= 1):
+        raise UsageError("--distractor-rate must be within 0..1")
     if not (0 <= min(cfg.tilt_deg) and max(cfg.tilt_deg) < 80):
         raise UsageError("--tilt-deg must be within 0..80 degrees")
     if min(cfg.force_n) < 0 or max(cfg.force_n) > 25:
@@ -380,6 +382,8 @@ def add_parser(sub) -> None:
     p.add_argument("--force-n", type=lambda s: parse_range(s, "force-n"), default=(1.0, 15.0))
     p.add_argument("--no-vessel", action="store_true", help="homogeneous phantom (for speckle checks)")
     p.add_argument("--no-vessel-rate", type=float, default=0.05, help="fraction of frames with the vessel out of view")
+    p.add_argument("--distractor-rate", type=float, default=0.3,
+                   help="fraction of sweeps with a vein beside the target (0: the paper's one-vessel phantom)")
     p.add_argument("--surface", choices=["flat", "cylinder", "mixed"], default="mixed")
     p.add_argument("--scene", choices=["phantom", "anatomy", "mixed"], default="phantom",
                    help="phantom: the paper's gel phantom; anatomy: in-vivo-like tissue layers and fascia; mixed: half each")
@@ -400,7 +404,8 @@ def _cmd(a) -> int:
         n=a.n, seed=a.seed, frames_per_sweep=a.frames_per_sweep, frequency_mhz=a.frequency_mhz,
         dynamic_range_db=a.dynamic_range_db, depth_mm=a.depth_mm, focus_mm=a.focus_mm, gain_db=a.gain_db,
         radius_mm=radius, radius_is_range=is_range, tilt_deg=a.tilt_deg, force_n=a.force_n,
-        no_vessel=a.no_vessel, no_vessel_rate=0.0 if a.no_vessel else a.no_vessel_rate, surface=a.surface, scene=a.scene,
+        no_vessel=a.no_vessel, no_vessel_rate=0.0 if a.no_vessel else a.no_vessel_rate, distractor_rate=a.distractor_rate,
+        surface=a.surface, scene=a.scene,
     )
     m = run(cfg, a.out, workers=a.workers, shard=a.shard, progress=not a.quiet)
     if m is not None:

@@ -40,6 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--loss", default="dice", choices=["dice", "dice_bce"], help="Eq. 1 soft dice (default) or dice + BCE")
     o.add_argument("--plateau-window", type=int, default=25,
                    help="iterations per step of the lr rule (/10 when the loss changes < 1e-4 for 10 steps); default 25")
+    o.add_argument("--final-decay", type=float, default=0.2, metavar="FRACTION",
+                   help="lr / 10 for the last FRACTION of the run's budget (default 0.2; 0: the paper's rule only)")
     o.add_argument("--epochs", type=int, default=0, help="stop after N epochs (0: no limit)")
     o.add_argument("--max-steps", type=int, default=0, help="stop after N steps (0: no limit)")
     o.add_argument("--max-minutes", type=float, default=0.0, help="stop after M minutes of training (0: no limit)")
@@ -65,12 +67,15 @@ def config_from_args(args):
 
     if args.epochs == 0 and args.max_steps == 0 and args.max_minutes == 0:
         raise UsageError("give a run length: --epochs N, --max-steps N or --max-minutes M")
+    if not 0.0 <= args.final_decay < 1.0:
+        raise UsageError(f"--final-decay {args.final_decay}: must be within [0, 1)")
     preset = args.preset or ("from-init" if args.init else "realtime")
     if preset != "from-init" and preset not in PRESETS:
         raise UsageError(f"unknown preset {preset!r}; choose one of {', '.join(sorted(PRESETS))}")
     return TrainConfig(
         data=tuple(str(Path(d)) for d in args.data), out=str(args.out), preset=preset, base_channels=args.base_channels,
         input_hw=parse_hw(args.input_size), batch_size=args.batch_size, lr=args.lr, plateau_window=args.plateau_window, loss=args.loss,
+        final_decay=args.final_decay,
         epochs=args.epochs, max_steps=args.max_steps, max_minutes=args.max_minutes, val_every=args.val_every,
         val_fraction=args.val_fraction, split=args.split,
         holdout=tuple(h for h in args.holdout.split(",") if h), seed=args.seed, augment=not args.no_augment,

@@ -68,6 +68,10 @@ class TrainConfig:
     min_lr: float = 1e-6
     loss_ema_beta: float = 0.9  # smoothing of the displayed / logged training loss
     plateau_window: int = 25  # iterations per step of the lr plateau rule
+    # lr / 10 for the last fraction of a step / time / epoch budget (0: never);
+    # the plateau rule rarely fires within a short budget, and a constant 1e-3
+    # leaves the validation Dice bouncing by +-0.02 at the end.
+    final_decay: float = 0.0
     loss: str = "dice"
     dice_smooth: float = 1.0
     epochs: int = 0  # 0: no epoch limit
@@ -243,7 +247,7 @@ class Trainer:
         use_amp = cfg.amp and device.type == "cuda"
         scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
         state = {"epoch": 0, "step": 0, "batch_in_epoch": 0, "wall_s": 0.0, "best_dice": -1.0, "loss_ema": None,
-                 "window_sum": 0.0, "window_n": 0}
+                 "window_sum": 0.0, "window_n": 0, "final_decayed": False}
         if resume_ckpt is not None:
             model.load_state_dict(clean_state_dict(resume_ckpt["model"]))
             opt.load_state_dict(resume_ckpt["optimizer"])
@@ -355,6 +359,17 @@ class Trainer:
         per_epoch = len(train_ds) // (cfg.batch_size * di.world) if di.world > 1 else -(-len(train_ds) // cfg.batch_size)
         if per_epoch == 0:
             raise UsageError(f"{len(train_ds)} training frames are fewer than one batch per rank; lower --batch-size")
+        def budget_progress(elapsed_min: float) -> float:
+            """Share of the run's budget used (the largest of steps, minutes, epochs)."""
+            p = 0.0
+            if cfg.max_steps:
+                p = max(p, state["step"] / cfg.max_steps)
+            if cfg.max_minutes:
+                p = max(p, elapsed_min / cfg.max_minutes)
+            if cfg.epochs:
+                p = max(p, (state["epoch"] + state["batch_in_epoch"] / per_epoch) / cfg.epochs)
+            return p
+
         done = False
         net.train()
         pbar = tqdm(total=cfg.max_steps or None, initial=state["step"], disable=not show, mininterval=2,
@@ -382,7 +397,14 @@ class Trainer:
                     state["batch_in_epoch"] += 1
                     elapsed_min = (time.perf_counter() - t_start) / 60
                     stop_flag = 1.0 if (cfg.max_minutes and elapsed_min >= cfg.max_minutes) else 0.0
-                    loss_avg, stop_any = all_mean([float(loss.detach()), stop_flag])
+                    decay_flag = 1.0 if budget_progress(elapsed_min) >= 1.0 - cfg.final_decay else 0.0
+                    loss_avg, stop_any, decay_any = all_mean([float(loss.detach()), stop_flag, decay_flag])
+                    if cfg.final_decay > 0 and decay_any > 0 and not state["final_decayed"]:
+                        state["final_decayed"] = True
+                        for g in opt.param_groups:
+                            g["lr"] = max(g["lr"] * cfg.lr_factor, cfg.min_lr)
+                        if di.main:
+                            self.log(f"step {state['step']}: last {cfg.final_decay:.0%} of the budget, lr -> {opt.param_groups[0]['lr']:.1e}")
                     running.append(loss_avg)
                     ema = state["loss_ema"]
                     state["loss_ema"] = loss_avg if ema is None else cfg.loss_ema_beta * ema + (1 - cfg.loss_ema_beta) * loss_avg
