@@ -89,15 +89,23 @@ class RingBuffer:
     def __init__(self, size: int):
         self.size = int(size)
         self._clouds: deque = deque(maxlen=self.size)
+        self._centres: deque = deque(maxlen=self.size)
 
     def push(self, cloud: np.ndarray) -> None:
         c = np.asarray(cloud, dtype=float).reshape(-1, 3)
         if not np.all(np.isfinite(c)):
             raise ValueError("point cloud holds NaN or inf")
         self._clouds.append(c)
+        self._centres.append(cloud_centre(c))
 
     def clear(self) -> None:
         self._clouds.clear()
+        self._centres.clear()
+
+    @property
+    def centres(self) -> list[np.ndarray]:
+        """``cloud_centre`` of each cloud, oldest first."""
+        return list(self._centres)
 
     @property
     def full(self) -> bool:
@@ -120,17 +128,50 @@ def subsample(points: np.ndarray, n: int) -> np.ndarray:
     return p[idx]
 
 
-def spread_clouds(clouds: list[np.ndarray], mu: float) -> np.ndarray:
+def cloud_centre(cloud: np.ndarray) -> np.ndarray:
+    """Centre C_j of one boundary cloud: the centre of the circle fitted in its plane.
+
+    For a whole contour this is the centroid of Eq. 7. When the image border
+    cuts the lumen (a large vessel, an aneurysm reaching the bottom of the
+    image), the mean of the remaining points moves away from the axis, and
+    Eq. 7 multiplies that drift by mu: the fitted axis tilted by 30 deg on an
+    aneurysm cut 2 mm by the image bottom. A least-squares (Kasa) circle
+    through the arc keeps the centre on the axis. Falls back to the mean for
+    fewer than 6 points or a degenerate (straight) arc.
+    """
+    c = np.asarray(cloud, float)
+    m = c.mean(axis=0)
+    if len(c) < 6:
+        return m
+    X = c - m
+    _, sv, vt = np.linalg.svd(X, full_matrices=False)
+    if sv[1] < 1e-6 * max(sv[0], 1e-12):
+        return m
+    u, w = X @ vt[0], X @ vt[1]
+    A = np.column_stack([u, w, np.ones_like(u)])
+    sol, *_ = np.linalg.lstsq(A, u * u + w * w, rcond=None)
+    cu, cw = 0.5 * sol[0], 0.5 * sol[1]
+    r2 = sol[2] + cu * cu + cw * cw
+    extent = float(np.sqrt((u * u + w * w).max()))
+    if not (np.isfinite(cu) and np.isfinite(cw)) or r2 <= 0 or np.hypot(cu, cw) > 2.0 * extent:
+        return m
+    return m + cu * vt[0] + cw * vt[1]
+
+
+def spread_clouds(clouds: list[np.ndarray], mu: float, centres: list[np.ndarray] | None = None) -> np.ndarray:
     """Eq. 7: P'_i = P_i + mu (C_j - C_1) for every P_i in cloud j; all stacked.
 
-    The centroids of cross-sections lie on the vessel axis however the image
+    The centres of cross-sections lie on the vessel axis however the image
     plane moves, so this rigid shift along C_j - C_1 keeps every cloud on the
-    same cylinder while separating heavily overlapping ones.
+    same cylinder while separating heavily overlapping ones. C_j:
+    ``cloud_centre`` (given, or computed here).
     """
     if not clouds:
         return np.zeros((0, 3))
-    c1 = clouds[0].mean(axis=0)
-    return np.concatenate([c + mu * (c.mean(axis=0) - c1) for c in clouds], axis=0)
+    if centres is None:
+        centres = [cloud_centre(c) for c in clouds]
+    c1 = centres[0]
+    return np.concatenate([c + mu * (cj - c1) for c, cj in zip(clouds, centres)], axis=0)
 
 
 @dataclass
@@ -216,7 +257,8 @@ class CenterlineEstimator:
         clouds = self.buffer.clouds
         if not clouds:
             return None
-        fit = fit_centerline(clouds, self.direction, self.radius_mm, self.params, self.compression_axis)
+        fit = fit_centerline(clouds, self.direction, self.radius_mm, self.params, self.compression_axis,
+                             centres=self.buffer.centres)
         self.direction = fit.direction
         self.radius_mm = fit.radius_mm
         self.last = fit
@@ -224,17 +266,23 @@ class CenterlineEstimator:
 
 
 def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
-                   params: CenterlineParams = CenterlineParams(), compression_axis=None) -> CenterlineFit:
+                   params: CenterlineParams = CenterlineParams(), compression_axis=None,
+                   centres: list[np.ndarray] | None = None) -> CenterlineFit:
     """Tick-tock SQP on Eq. 6 for the given clouds (oldest first).
 
     With ``compression_axis`` (unit, base frame: the direction the probe
     presses) the fit also gives the flattened lumen's semi-axes and the
     undeformed radius (``CenterlineParams.lateral_bulge_ratio``)."""
     p = params
-    P = spread_clouds(clouds, p.mu)
-    C = P.mean(axis=0)
+    if centres is None:
+        centres = [cloud_centre(c) for c in clouds]
+    P = spread_clouds(clouds, p.mu, centres)
+    cents = np.asarray(centres)
+    # a point on the axis: the mean of the spread centres (the points' mean for whole contours,
+    # and still on the axis when the image border cuts the lumen)
+    w_pts = np.array([len(c) for c in clouds], float)
+    C = ((cents + p.mu * (cents - cents[0])) * w_pts[:, None]).sum(axis=0) / w_pts.sum()
     W = P - C
-    cents = np.array([c.mean(axis=0) for c in clouds])
     spread = float(np.linalg.norm(cents - cents[0], axis=1).max()) if len(cents) > 1 else 0.0
     degenerate = spread < p.min_spread_mm
     basis = _basis(n_prev)
@@ -279,7 +327,7 @@ def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
             k = p.lateral_bulge_ratio
             r_und = float(np.clip((axes[0] + k * axes[1]) / (1.0 + k), p.r_low_mm, p.r_high_mm + eps))
     return CenterlineFit(
-        direction=n, centroid_mm=clouds[-1].mean(axis=0), radius_mm=r, radius_mean_mm=float(d.mean()),
+        direction=n, centroid_mm=np.asarray(centres[-1]), radius_mm=r, radius_mean_mm=float(d.mean()),
         eps_mm=eps, cost=cost, degenerate=bool(degenerate), n_points=len(P), n_clouds=len(clouds),
         n_evals=evals, spread_mm=spread, radius_undeformed_mm=r_und, semi_axes_mm=axes,
     )

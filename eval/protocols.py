@@ -43,7 +43,8 @@ def build_phantom(scenario: str, radius_mm: float = 7.5, depth_mm: float = 18.0,
     if scenario == "aneurysm":
         v = Vessel.straight((0.0, y0, -depth_mm), (0.0, y0 + L, -depth_mm), radius_mm, n_points=401, name="target")
         frac = (start_mm + 0.5 * length_mm) / L
-        v = v.with_aneurysm(center_fraction=frac, length_mm=20.0, factor=2.0)
+        # "radius doubling over 2 cm": from r to 2 r over 20 mm, back over the next 20 mm
+        v = v.with_aneurysm(center_fraction=frac, length_mm=40.0, factor=2.0)
         # keep the dilated lumen under the surface: deepen the vessel by the extra radius
         return Phantom(vessels=(v,), seed=seed)
     if scenario == "distractor":

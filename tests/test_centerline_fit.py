@@ -168,3 +168,25 @@ def test_compression_compensated_radius_recovers_the_undeformed_tube():
             f2, f3 = est2.update(), est3.update()
     assert abs(f2.radius_undeformed_mm - 6.0) < 0.1
     assert f3.radius_undeformed_mm == f3.radius_mm
+
+
+def test_lumen_cut_by_the_image_border_keeps_the_axis():
+    """An aneurysm (7.5 -> 15 mm) whose lower part falls below the image: the mean of the
+    remaining boundary points rises with the radius, and Eq. 7 with plain centroids tilted
+    the axis by ~34 deg; circle-fitted centres keep it within a few degrees."""
+    from eval.centerline import cloud_centre
+
+    rng = np.random.default_rng(0)
+    phi = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    arc = np.stack([7.0 * np.cos(phi), np.zeros_like(phi), 7.0 * np.sin(phi)], 1)[np.sin(phi) > -0.6]
+    np.testing.assert_allclose(cloud_centre(arc + [1.0, 2.0, 3.0]), [1.0, 2.0, 3.0], atol=1e-9)
+    est = CenterlineEstimator(CenterlineParams(), initial_direction=[0, 1, 0])
+    worst = 0.0
+    for k in range(400):
+        s = 0.2 * k
+        r = 7.5 * (1 + 0.5 * (1 + np.cos(np.pi * np.clip((s - 40) / 10, -1, 1))))
+        pts = np.stack([r * np.cos(phi), np.full_like(phi, s), r * np.sin(phi)], 1)
+        est.push(pts[pts[:, 2] > -13.0] + rng.normal(0, 0.1, (int((pts[:, 2] > -13.0).sum()), 3)))
+        if est.buffer.full:
+            worst = max(worst, _angle(est.update().direction, [0, 1, 0]))
+    assert worst < 4.0
