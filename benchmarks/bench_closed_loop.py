@@ -39,7 +39,8 @@ def main() -> None:
     ap.add_argument("--model", default=None, help="ONNX model for the segment step (default: oracle masks)")
     ap.add_argument("--robot", default="mujoco", choices=("mujoco", "kinematic"))
     ap.add_argument("--length-mm", type=float, default=60.0)
-    ap.add_argument("--threads", type=int, default=1, help="onnxruntime threads")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="onnxruntime threads (default: all cores, as one sweep at a time gets in usseg-eval)")
     args = ap.parse_args()
 
     opt = bench_optimiser()
@@ -48,7 +49,10 @@ def main() -> None:
 
     from eval.scan_loop import ModelSegmenter, SweepSpec, run_sweep
 
-    seg = ModelSegmenter(args.model, threads=args.threads) if args.model else None
+    import os
+
+    threads = args.threads or min(os.cpu_count() or 1, 4)
+    seg = ModelSegmenter(args.model, threads=threads) if args.model else None
     spec = SweepSpec(robot=args.robot, segmenter=args.model or "oracle", initial_error_deg=30.0,
                      length_mm=args.length_mm)
     run_sweep(SweepSpec(robot=args.robot, length_mm=5.0), segmenter=seg)  # warm-up (numba, onnxruntime)

@@ -70,6 +70,10 @@ class CenterlineParams:
     # in plane strain (the usseg simulator's model; robot_sim_anchors 5.3).
     # 0 disables it (the reported radius is then Eq. 6's r_v).
     lateral_bulge_ratio: float = 0.5
+    # The radius ("tock") step is a convex QP in (r, eps): "exact" solves its KKT
+    # conditions in closed form (same minimiser as SLSQP to 1e-6 mm, tested; saves
+    # ~1 ms of scipy overhead per image), "slsqp" runs scipy's SLSQP on it as the paper did.
+    radius_solver: str = "exact"
 
     def validate(self) -> "CenterlineParams":
         if self.ring_size < 1:
@@ -78,6 +82,8 @@ class CenterlineParams:
             raise ValueError(f"radius bounds r_low_mm={self.r_low_mm}, r_high_mm={self.r_high_mm}: need 0 < r_l < r_h")
         if self.mu < 0 or self.lambda1 < 0 or self.lambda2 < 0:
             raise ValueError("mu, lambda1 and lambda2 must be >= 0")
+        if self.radius_solver not in ("exact", "slsqp"):
+            raise ValueError(f"radius_solver={self.radius_solver!r}: expected 'exact' or 'slsqp'")
         if self.lateral_bulge_ratio < 0:
             raise ValueError(f"lateral_bulge_ratio={self.lateral_bulge_ratio}: must be >= 0 (0: no compensation)")
         return self
@@ -229,6 +235,21 @@ def radius_objective(x, d, r_prev, lambda2):
     return f, np.array([-float(res.mean()) + lambda2 * (r - r_prev), eps])
 
 
+def radius_step_exact(d: np.ndarray, r_prev: float, p: CenterlineParams) -> tuple[float, float]:
+    """Minimiser of ``radius_objective`` under r_l < r <= eps + r_h, eps > 0 (closed form).
+
+    eps only enters as eps^2 / 2 and through the bound, so eps = max(r - r_h, 0) and
+    the cost is a convex piecewise quadratic in r: r = (mean d + lambda2 r') / (1 + lambda2)
+    below r_h, else (mean d + r_h + lambda2 r') / (2 + lambda2); then the hard lower bound.
+    """
+    m, lam = float(np.mean(d)), p.lambda2
+    r = (m + lam * r_prev) / (1.0 + lam)
+    if r > p.r_high_mm:
+        r = (m + p.r_high_mm + lam * r_prev) / (2.0 + lam)
+    r = max(r, p.r_low_mm * (1 + 1e-6))
+    return r, max(r - p.r_high_mm, 1e-9)
+
+
 class CenterlineEstimator:
     """Ring buffer + Eq. 6 solver, carrying the previous solution (n', r')."""
 
@@ -309,13 +330,17 @@ def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
             n = normalize(n + res.x[0] * e1 + res.x[1] * e2)
         # tock: radius and eps, direction fixed
         d, _, _ = _distances(W, n)
-        res = minimize(
-            radius_objective, np.array([r, eps]), args=(d, r_prev, p.lambda2), jac=True, method="SLSQP",
-            bounds=[(p.r_low_mm * (1 + 1e-6), None), (1e-9, None)], constraints=cons,
-            options={"maxiter": p.max_iter, "ftol": 1e-12},
-        )
-        evals += int(res.nfev)
-        r, eps = float(res.x[0]), float(res.x[1])
+        if p.radius_solver == "exact":
+            r, eps = radius_step_exact(d, r_prev, p)
+            evals += 1
+        else:
+            res = minimize(
+                radius_objective, np.array([r, eps]), args=(d, r_prev, p.lambda2), jac=True, method="SLSQP",
+                bounds=[(p.r_low_mm * (1 + 1e-6), None), (1e-9, None)], constraints=cons,
+                options={"maxiter": p.max_iter, "ftol": 1e-12},
+            )
+            evals += int(res.nfev)
+            r, eps = float(res.x[0]), float(res.x[1])
     d, _, _ = _distances(W, n)
     if n @ basis[2] < 0:
         n = -n

@@ -202,6 +202,7 @@ class OperatorPilot:
 # ----------------------------------------------------------------------------- parallel execution
 
 _WORKER_CACHE: dict = {}
+_SEG_THREADS = 1  # onnxruntime threads per sweep process (set by run_sweeps: cores / workers)
 
 
 def _run_one(spec):
@@ -220,7 +221,8 @@ def _run_one(spec):
         ph, sim = _WORKER_CACHE[key]
         skey = ("seg", spec.segmenter)
         if skey not in _WORKER_CACHE:
-            _WORKER_CACHE[skey] = OracleSegmenter() if spec.segmenter == "oracle" else ModelSegmenter(spec.segmenter)
+            _WORKER_CACHE[skey] = (OracleSegmenter() if spec.segmenter == "oracle"
+                                    else ModelSegmenter(spec.segmenter, threads=_SEG_THREADS))
         seg = _WORKER_CACHE[skey]
     except Exception as e:  # a model that cannot load: every sweep reports it
         ph = sim = seg = None
@@ -234,9 +236,11 @@ def _run_one(spec):
     return run_sweep(spec, phantom=ph, segmenter=seg, simulator=sim)
 
 
-def _init_worker():
+def _init_worker(seg_threads: int = 1):
     import os
 
+    global _SEG_THREADS
+    _SEG_THREADS = max(1, int(seg_threads))
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         import cv2
@@ -250,9 +254,12 @@ def run_sweeps(specs, workers: int = 1, progress: bool = True, desc: str = "swee
     """Run sweeps, in parallel over processes when workers > 1; results in spec order."""
     from tqdm import tqdm
 
+    import os
+
     results = [None] * len(specs)
+    cores = os.cpu_count() or 1
     if workers <= 1 or len(specs) <= 1:
-        _init_worker()
+        _init_worker(min(cores, 4))  # one sweep at a time: the model gets the cores (not spinning)
         for i, s in enumerate(tqdm(specs, desc=desc, disable=not progress)):
             results[i] = _run_one(s)
         return results
@@ -260,7 +267,8 @@ def run_sweeps(specs, workers: int = 1, progress: bool = True, desc: str = "swee
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker) as ex:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(max(1, cores // workers),)) as ex:
         futs = {ex.submit(_run_one, s): i for i, s in enumerate(specs)}
         for f in tqdm(as_completed(futs), total=len(futs), desc=desc, disable=not progress):
             results[futs[f]] = f.result()

@@ -190,3 +190,24 @@ def test_lumen_cut_by_the_image_border_keeps_the_axis():
         if est.buffer.full:
             worst = max(worst, _angle(est.update().direction, [0, 1, 0]))
     assert worst < 4.0
+
+
+def test_exact_radius_step_equals_slsqp():
+    """The closed-form tock step is the minimiser SLSQP finds, inside and beyond the soft bound."""
+    from dataclasses import replace as _r
+
+    from scipy.optimize import minimize
+
+    from eval.centerline import radius_step_exact
+
+    rng = np.random.default_rng(1)
+    p = CenterlineParams(r_low_mm=1.0, r_high_mm=9.0)
+    cons = ({"type": "ineq", "fun": lambda x: x[1] + p.r_high_mm - x[0]},)
+    for mean_d, r_prev, lam in ((7.0, 6.5, 1.0), (12.0, 10.0, 1.0), (0.5, 0.8, 0.3), (9.5, 8.0, 0.0)):
+        d = mean_d + rng.normal(0, 0.3, 200)
+        pp = _r(p, lambda2=lam)
+        r, eps = radius_step_exact(d, r_prev, pp)
+        res = minimize(radius_objective, np.array([r_prev, 0.1]), args=(d, r_prev, lam), jac=True, method="SLSQP",
+                       bounds=[(p.r_low_mm * (1 + 1e-6), None), (1e-9, None)], constraints=cons,
+                       options={"maxiter": 100, "ftol": 1e-14})
+        assert r == pytest.approx(res.x[0], abs=1e-5) and eps == pytest.approx(res.x[1], abs=1e-5)
