@@ -74,6 +74,13 @@ class CenterlineParams:
     # conditions in closed form (same minimiser as SLSQP to 1e-6 mm, tested; saves
     # ~1 ms of scipy overhead per image), "slsqp" runs scipy's SLSQP on it as the paper did.
     radius_solver: str = "exact"
+    # Hold the direction (no tick step) while the lumen radius changes faster than
+    # this along the buffer (mm per mm of vessel; an aneurysm's wall, a branching).
+    # A plane cutting a tapering tube off-normal sees one side wider than the
+    # other, which Eq. 6 reads as a turn of the axis; in the loop the probe then
+    # turns and the error feeds itself (30-36 deg swings on the 7.5 -> 15 mm
+    # aneurysm). 0 disables the hold.
+    max_taper: float = 0.2
 
     def validate(self) -> "CenterlineParams":
         if self.ring_size < 1:
@@ -196,6 +203,7 @@ class CenterlineFit:
     n_evals: int = 0
     spread_mm: float = 0.0
     # undeformed radius from the flattened cross-section (== radius_mm without a compression axis)
+    taper: float = 0.0  # d(radius)/d(arclength) over the buffer; above max_taper the direction is held
     radius_undeformed_mm: float = float("nan")
     semi_axes_mm: tuple[float, float] = (float("nan"), float("nan"))  # (lateral, along the compression axis)
 
@@ -308,6 +316,17 @@ def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
     degenerate = spread < p.min_spread_mm
     basis = _basis(n_prev)
     n = basis[2].copy()
+    taper = 0.0
+    if not degenerate and len(clouds) >= 3:
+        # per-cloud mean radius about the current axis against the position along it
+        d0, _, _ = _distances(W, n)
+        cuts = np.cumsum([len(c) for c in clouds])[:-1]
+        r_j = np.array([seg.mean() for seg in np.split(d0, cuts)])
+        s_j = cents @ n
+        s_c = s_j - s_j.mean()
+        if float(s_c @ s_c) > 1e-9:
+            taper = float(s_c @ (r_j - r_j.mean()) / (s_c @ s_c))
+    hold = degenerate or (p.max_taper > 0 and abs(taper) > p.max_taper)
     groups = np.repeat(np.arange(len(clouds)), [len(c) for c in clouds]) if p.per_cloud_radius else None
     if r_prev is None:
         d0, _, _ = _distances(W, n)
@@ -318,7 +337,7 @@ def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
     tmax = np.tan(np.radians(p.max_tilt_deg))
     cons = ({"type": "ineq", "fun": lambda x: x[1] + p.r_high_mm - x[0], "jac": lambda x: np.array([-1.0, 1.0])},)
     for _ in range(max(1, p.tick_tock_rounds)):
-        if not degenerate:
+        if not hold:
             # tick: direction, radius fixed. Re-base on the current n so (a, b) start at 0
             # while the stabilisation term still measures the angle to n_prev.
             res = minimize(
@@ -354,7 +373,7 @@ def fit_centerline(clouds: list[np.ndarray], n_prev, r_prev: float | None,
     return CenterlineFit(
         direction=n, centroid_mm=np.asarray(centres[-1]), radius_mm=r, radius_mean_mm=float(d.mean()),
         eps_mm=eps, cost=cost, degenerate=bool(degenerate), n_points=len(P), n_clouds=len(clouds),
-        n_evals=evals, spread_mm=spread, radius_undeformed_mm=r_und, semi_axes_mm=axes,
+        n_evals=evals, spread_mm=spread, taper=taper, radius_undeformed_mm=r_und, semi_axes_mm=axes,
     )
 
 

@@ -211,3 +211,43 @@ def test_exact_radius_step_equals_slsqp():
                        bounds=[(p.r_low_mm * (1 + 1e-6), None), (1e-9, None)], constraints=cons,
                        options={"maxiter": 100, "ftol": 1e-14})
         assert r == pytest.approx(res.x[0], abs=1e-5) and eps == pytest.approx(res.x[1], abs=1e-5)
+
+
+def _aneurysm_loop(params, frames=420, gain=0.2, seed=0):
+    """A probe plane that turns towards the estimate while marching 0.2 mm per frame along a
+    tube whose radius doubles (7.5 -> 15 mm) over 20 mm and back; worst estimate error (deg)."""
+    rng = np.random.default_rng(seed)
+
+    def r_of(y):
+        return 7.5 * (1 + 0.5 * (1 + np.cos(np.pi * np.clip((y - 40.0) / 20.0, -1, 1))))
+
+    est = CenterlineEstimator(params, initial_direction=[0, 1, 0], compression_axis=[0, 0, 1])
+    yaw, pos, worst = 0.0, np.zeros(3), 0.0
+    t = np.linspace(0.0, 30.0, 1501)
+    ang = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    for _ in range(frames):
+        X = np.array([np.cos(yaw), -np.sin(yaw), 0.0])
+        d = np.cos(ang)[:, None] * X + np.sin(ang)[:, None] * np.array([0.0, 0.0, 1.0])
+        q = pos + t[None, :, None] * d[:, None, :]  # rays in the image plane
+        f = np.hypot(q[..., 0], q[..., 2]) - r_of(q[..., 1])
+        i = np.argmax(f >= 0, axis=1)  # first sample outside the lumen
+        pts = q[np.arange(len(ang)), i] + rng.normal(0, 0.1, (len(ang), 3))
+        est.push(pts)
+        if est.buffer.full:
+            n = est.update().direction
+            n = n if n[1] > 0 else -n
+            yaw += gain * (np.arctan2(n[0], n[1]) - yaw)
+            pos = pos + 0.2 * np.array([np.sin(yaw), np.cos(yaw), 0.0])
+            pos[0] *= 0.5  # centring
+            worst = max(worst, _angle(n, [0, 1, 0]))
+    return worst
+
+
+def test_direction_held_while_the_radius_changes_fast():
+    """Off-normal cuts of a tapering tube look like a turn; fed back through the probe this
+    swung the axis by ~35 deg on an aneurysm. Holding the direction while |dr/ds| > 0.2
+    keeps it within a few degrees."""
+    from dataclasses import replace as _r
+
+    assert _aneurysm_loop(CenterlineParams()) < 3.0
+    assert _aneurysm_loop(_r(CenterlineParams(), max_taper=0.0)) > 10.0
