@@ -3,8 +3,11 @@
     usseg-eval segment --model MODEL.onnx --data DIR [--json OUT] [--threads N] [--save-masks FOLDER]
 
 Every frame goes through ``usseg.inference.SegmentationModel`` (the runtime
-the robot uses: resize to the network, threshold, largest blob), at the
-frame's own size. Reports Dice mean ± SD, IoU, HD95 and ASSD in mm (the
+the robot uses: resize to the network, threshold, blob selection), at the
+frame's own size. Frames of one recording are segmented in order (the
+manifest's ``frame_index``, else the natural order of the names) and keep the
+blob nearest the previous frame's vessel, as the paper does (``--track none``:
+every frame alone, largest blob). Reports Dice mean ± SD, IoU, HD95 and ASSD in mm (the
 conventions of ``usseg.metrics``), per-recording means when the manifest names
 recordings (dataset.json rows or a manifest.csv ``sequence`` column), the
 median and p95 latency per frame (whole wrapper call, after warm-up), a
@@ -47,6 +50,9 @@ def add_parser(subparsers) -> None:
                    help="pixel spacing of the input frames when the dataset has none (mm per column,row)")
     p.add_argument("--groups", default="", metavar="REC[,REC]", help="score only these recordings")
     p.add_argument("--name", default=None, help="dataset label in the table (default: folder name)")
+    p.add_argument("--track", default="auto", choices=["auto", "none"],
+                   help="auto: within a recording keep the blob nearest the previous frame's (the paper's rule); "
+                        "none: every frame alone, largest blob")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -95,8 +101,24 @@ def write_sheet(path: Path, tiles: list) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def natural_key(name: str) -> list:
+    """'slice_599' before 'slice_1069': digit runs compare as numbers."""
+    import re
+
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
+
+
+def tracking_order(index, groups: dict, names: list[str]) -> list[str]:
+    """Frames grouped by recording, each recording in acquisition order."""
+    def key(n):
+        fi = index.rows.get(n, {}).get("frame_index")
+        return (natural_key(groups[n]), 0 if fi is not None else 1, fi if fi is not None else 0, natural_key(n))
+
+    return sorted(names, key=key)
+
+
 def evaluate(model: SegmentationModel, data: Path, spacing_mm=None, groups_filter=(), save_masks: Path | None = None,
-             progress: bool = True) -> tuple[dict, list[dict], list]:
+             progress: bool = True, track: bool = True) -> tuple[dict, list[dict], list]:
     index = open_dataset(data)
     if not index.names:
         raise UsageError(f"{data}: dataset has no frames in images/")
@@ -104,15 +126,25 @@ def evaluate(model: SegmentationModel, data: Path, spacing_mm=None, groups_filte
     names = [n for n in index.names if not groups_filter or groups[n] in groups_filter]
     if not names:
         raise UsageError(f"{data}: no frame belongs to --groups {','.join(groups_filter)}")
+    track = track and len(set(groups[n] for n in names)) < len(names)
+    if track:
+        names = tracking_order(index, groups, names)
+    prev_of: dict[str, tuple | None] = {}
     warm = load_pair(index, names[0])[0]
     for _ in range(3):
         model.segment(warm)
     rows, scores, keep = [], [], []
     spacing_source = set()
+    prev, prev_group = None, None
     for name in tqdm(names, desc="segment", disable=not progress, mininterval=2):
         image, ref = load_pair(index, name)
+        if groups[name] != prev_group:
+            prev, prev_group = None, groups[name]
+        prev_of[name] = prev if track else None
         t0 = time.perf_counter()
-        seg = model.segment(image)
+        seg = model.segment(image, prev_of[name])
+        if track and seg.centroid_uv is not None:
+            prev = seg.centroid_uv
         lat = (time.perf_counter() - t0) * 1e3
         sp, src = _spacing_for(index, name, image.shape, spacing_mm, model.metadata)
         spacing_source.add(src)
@@ -134,6 +166,7 @@ def evaluate(model: SegmentationModel, data: Path, spacing_mm=None, groups_filte
         "threads": model.session.get_session_options().intra_op_num_threads,
         "providers": model.providers,
         "spacing_source": sorted(spacing_source),
+        "tracking": "previous frame's blob within each recording" if track else "largest blob per frame",
         "model": str(model.path),
         "preset": model.metadata.get("preset"),
         "data": str(data),
@@ -150,7 +183,7 @@ def evaluate(model: SegmentationModel, data: Path, spacing_mm=None, groups_filte
     tiles = []
     for k in picks:
         image, ref = load_pair(index, rows[k]["name"])
-        pred = model.segment(image).mask
+        pred = model.segment(image, prev_of[rows[k]["name"]]).mask
         tiles.append(overlay(image, ref, pred, f"{rows[k]['name']}  Dice {rows[k]['dice']:.3f}"))
     return summary, rows, tiles
 
@@ -180,7 +213,8 @@ def run(args) -> int:
             raise UsageError(f"--spacing-mm {args.spacing_mm!r}: expected two positive numbers LAT,AX") from None
     model = SegmentationModel(args.model, threads=args.threads, device=args.device)
     groups = tuple(g for g in args.groups.split(",") if g)
-    summary, rows, tiles = evaluate(model, args.data, spacing, groups, args.save_masks, not args.no_progress)
+    summary, rows, tiles = evaluate(model, args.data, spacing, groups, args.save_masks, not args.no_progress,
+                                    track=args.track == "auto")
     label = args.name or Path(args.data).name
     print(table_i(summary, label))
     print(f"latency per frame: median {summary['latency_ms_median']:.2f} ms, p95 {summary['latency_ms_p95']:.2f} ms "

@@ -48,3 +48,43 @@ def test_segment_errors(tmp_path, capsys):
     cv2.imwrite(str(data / "masks" / "f0001.png"), np.zeros((10, 10), np.uint8))
     assert run_cli(eval_main, ["segment", "--model", str(model), "--data", str(data), "--no-progress"]) == 2
     assert "f0001.png" in capsys.readouterr().err
+
+
+def test_segment_tracks_the_vessel_within_a_recording(tmp_path):
+    """Two dark blobs per frame: the target (in the mask) on the left, a vein on the right
+    that is larger in the later frames. Alone, every frame keeps its largest blob (the
+    vein: Dice 0); tracked in acquisition order (names sort naturally: slice_9 before
+    slice_10), the blob nearest the previous frame's vessel stays the target."""
+    import csv as _csv
+
+    from usseg.dataset import write_frame
+
+    rng = np.random.default_rng(0)
+    root = tmp_path / "rec"
+    rows = []
+    for k, i in enumerate((8, 9, 10, 11, 12)):
+        h, w = 64, 96
+        amp = rng.rayleigh(1.0, (h, w)).astype(np.float32)
+        img = np.clip(70 + 45 * amp, 0, 255).astype(np.uint8)
+        mask = np.zeros((h, w), np.uint8)
+        cv2.circle(mask, (24 + k, 32), 9, 1, -1)
+        vein = np.zeros_like(mask)
+        cv2.circle(vein, (72, 32), 6 if k == 0 else 12, 1, -1)
+        img[(mask > 0) | (vein > 0)] = 12
+        name = f"rec_slice_{i}"
+        write_frame(root, name, img, mask)
+        rows.append({"file": f"{name}.png", "sequence": "rec"})
+    with open(root / "manifest.csv", "w", newline="") as f:
+        wr = _csv.DictWriter(f, fieldnames=["file", "sequence"])
+        wr.writeheader()
+        wr.writerows(rows)
+    model = make_dark_is_vessel_onnx(tmp_path / "m.onnx", (64, 96))
+    res = {}
+    for track in ("auto", "none"):
+        out = tmp_path / f"{track}.json"
+        assert run_cli(eval_main, ["segment", "--model", str(model), "--data", str(root), "--json", str(out),
+                                   "--threads", "1", "--track", track, "--spacing-mm", "0.15,0.15",
+                                   "--no-progress"]) == 0
+        res[track] = json.loads(out.read_text())
+    assert res["auto"]["dice_mean"] > 0.9
+    assert res["none"]["dice_mean"] < 0.3  # 4 of 5 frames take the vein
