@@ -45,6 +45,17 @@ def test_writes_run_and_splits_by_sweep(data, tmp_path):
     assert ck["optimizer"]["param_groups"][0]["lr"] <= 1e-3
 
 
+def test_lr_divided_by_ten_for_the_last_fifth_of_the_budget(data, tmp_path):
+    def lrs(run, *extra):
+        assert train(["--data", data, "--out", run, "--max-steps", 10, "--val-every", 1, *TINY, *extra]) == 0
+        with open(run / "log.csv") as f:
+            return [float(r["lr"]) for r in csv.DictReader(f)]
+
+    lr = lrs(tmp_path / "a")
+    assert lr[:7] == [1e-3] * 7 and lr[7:] == [1e-4] * 3  # decayed after step 8 of 10
+    assert lrs(tmp_path / "b", "--final-decay", "0") == [1e-3] * 10  # the paper's plateau rule only
+
+
 def test_resume_continues_like_uninterrupted_run(data, tmp_path):
     common = ["--data", data, "--val-every", 3, "--seed", 3, *TINY]
     assert train([*common, "--out", tmp_path / "full", "--max-steps", 6]) == 0

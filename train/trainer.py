@@ -370,6 +370,11 @@ class Trainer:
                 p = max(p, (state["epoch"] + state["batch_in_epoch"] / per_epoch) / cfg.epochs)
             return p
 
+        if state["final_decayed"] and budget_progress((time.perf_counter() - t_start) / 60) < 1.0 - cfg.final_decay:
+            # resumed with a larger budget: the decay belongs to the end of the new one
+            state["final_decayed"] = False
+            for g in opt.param_groups:
+                g["lr"] = g["lr"] / cfg.lr_factor
         done = False
         net.train()
         pbar = tqdm(total=cfg.max_steps or None, initial=state["step"], disable=not show, mininterval=2,

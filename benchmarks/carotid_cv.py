@@ -1,0 +1,114 @@
+"""Carotid Dice on recordings a model has never seen: cross-validation by recording.
+
+    python benchmarks/carotid_cv.py --name NAME [--init CKPT | --init none] [--steps 900] [--folds 3|loro]
+                                    [--data DIR] [--out outputs/carotid_cv] [-- extra usseg-train args]
+
+For every fold, trains on the other recordings (``usseg-train --holdout``,
+every frame of them: ``--split frame``), exports the last checkpoint to ONNX
+and scores the held-out recordings with ``usseg-eval segment`` (blob tracking
+within a recording, as the paper). Runs are step-budgeted, so the numbers do
+not depend on machine load. ``--folds 3`` (default) uses three fixed groups
+of the six carotid_momot_dev recordings (90 / 36 / 51 frames); ``loro``
+leaves one recording out at a time. Prints and writes (``OUT/NAME/summary.json``,
+``OUT/NAME/per_recording.png``) Dice per recording, their mean and the
+frame-weighted mean. An existing fold is re-scored, not re-trained.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "carotid_momot_dev"
+THREE_FOLDS = [["202201121748100022VAS"], ["202201121805150026VAS", "202201121807410028VAS"],
+               ["202201121752220024VAS", "202201121806070027VAS", "202201121808450029VAS"]]
+
+
+def recordings(data: Path) -> list[str]:
+    with open(data / "manifest.csv", newline="") as f:
+        return sorted({r["sequence"] for r in csv.DictReader(f)})
+
+
+def main() -> int:
+    argv = sys.argv[1:]
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    argv = argv[:argv.index("--")] if "--" in argv else argv
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--name", required=True)
+    ap.add_argument("--init", default="none", help="checkpoint to fine-tune from, or 'none' (from scratch)")
+    ap.add_argument("--steps", type=int, default=900)
+    ap.add_argument("--folds", default="3", choices=["3", "loro"])
+    ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    ap.add_argument("--out", type=Path, default=Path("outputs/carotid_cv"))
+    ap.add_argument("--checkpoint", default="last.pt", choices=["last.pt", "best.pt"])
+    a = ap.parse_args(argv)
+    if not (a.data / "manifest.csv").is_file():
+        print(f"error: {a.data}: no manifest.csv naming recordings (is ../shared present?)", file=sys.stderr)
+        return 2
+    recs = recordings(a.data)
+    folds = THREE_FOLDS if a.folds == "3" else [[r] for r in recs]
+    missing = sorted({r for f in folds for r in f} - set(recs))
+    if missing:
+        print(f"error: {a.data}: recordings {missing} are not in its manifest; use --folds loro", file=sys.stderr)
+        return 2
+    exe = Path(sys.executable).parent
+    root = a.out / a.name
+    root.mkdir(parents=True, exist_ok=True)
+    init = [] if a.init == "none" else ["--init", a.init]
+    dice: dict[str, list[float]] = {}
+    for k, hold in enumerate(folds):
+        run = root / f"fold{k}"
+        if not (run / a.checkpoint).exists():
+            with open(root / f"fold{k}_train.log", "w") as log:
+                subprocess.run([str(exe / "usseg-train"), "--data", str(a.data), "--out", str(run), "--holdout",
+                                ",".join(hold), "--split", "frame", "--max-steps", str(a.steps), "--val-every", "100",
+                                "--seed", "0", "--no-progress", *init, *extra], check=True, stdout=log,
+                               stderr=subprocess.STDOUT)
+        # research runs: a looser export check (the shipped model keeps the 1e-4 default)
+        subprocess.run([str(exe / "usseg-export"), "onnx", "--checkpoint", str(run / a.checkpoint), "--out",
+                        str(run / "model.onnx"), "--tolerance", "1e-3"], check=True, stdout=subprocess.DEVNULL)
+        subprocess.run([str(exe / "usseg-eval"), "segment", "--model", str(run / "model.onnx"), "--data", str(a.data),
+                        "--groups", ",".join(hold), "--json", str(run / "heldout.json"), "--no-progress"],
+                       check=True, stdout=subprocess.DEVNULL)
+        with open(run / "heldout_per_image.csv", newline="") as f:
+            for r in csv.DictReader(f):
+                dice.setdefault(r["recording"], []).append(float(r["dice"]))
+    per = {r: float(np.mean(v)) for r, v in sorted(dice.items())}
+    every = np.concatenate([np.asarray(v) for v in dice.values()])
+    summary = {"name": a.name, "init": a.init, "steps": a.steps, "folds": folds, "train_args": extra,
+               "checkpoint": a.checkpoint, "dice_per_recording": per, "n_per_recording": {r: len(v) for r, v in dice.items()},
+               "dice_mean_of_recordings": float(np.mean(list(per.values()))), "dice_frame_weighted": float(every.mean()),
+               "dice_sd_frames": float(every.std(ddof=1))}
+    from usseg.atomic import atomic_write_json
+
+    atomic_write_json(root / "summary.json", summary)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.2))
+    ax.bar(range(len(per)), list(per.values()), color="tab:blue")
+    ax.set_xticks(range(len(per)), [f"{r[-7:-3]}\n(n={len(dice[r])})" for r in per], fontsize=8)
+    ax.axhline(0.93, color="k", ls="--", lw=0.8, label="goal 0.93")
+    ax.axhline(0.90, color="grey", ls=":", lw=0.8, label="baseline ~0.90")
+    ax.set_ylim(0.6, 1.0)
+    ax.set_ylabel("Dice, unseen recording")
+    ax.set_title(f"{a.name}: mean {summary['dice_mean_of_recordings']:.3f}", fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(root / "per_recording.png", dpi=110)
+    print(f"{a.name}: " + " ".join(f"{r[-7:-3]} {v:.3f}" for r, v in per.items())
+          + f" | mean of recordings {summary['dice_mean_of_recordings']:.4f}, frame-weighted "
+          f"{summary['dice_frame_weighted']:.4f} -> {root / 'summary.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

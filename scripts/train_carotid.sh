@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Real-data model: simulation pre-training on in-vivo-like scenes, then
+# fine-tuning on labelled carotid recordings; writes OUT/carotid.onnx.
+#
+#   bash scripts/train_carotid.sh [DATA [OUT]]
+#
+# DATA: a usseg dataset folder or a real folder with images/, masks/ and a
+# manifest.csv naming recordings (default: ../shared/data/carotid_momot_dev).
+# Sizes (environment): PRE_FRAMES (1600), PRE_MIN (8 minutes), FT_STEPS (see
+# below), SEED (0). About 15 minutes on a 2-core CPU; leave-one-recording-out
+# numbers in README ("Real in-vivo data") come from benchmarks/carotid_cv.py.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DATA=${1:-../shared/data/carotid_momot_dev}
+OUT=${2:-outputs/carotid}
+PRE_FRAMES=${PRE_FRAMES:-1600}
+PRE_MIN=${PRE_MIN:-8}
+FT_STEPS=${FT_STEPS:-900}
+SEED=${SEED:-0}
+BIN=.venv/bin
+[ -x "$BIN/usseg-train" ] || { echo "error: run 'bash scripts/setup.sh' first (no .venv/bin/usseg-train)" >&2; exit 2; }
+[ -d "$DATA/images" ] || { echo "error: $DATA: no images/ folder; give a dataset folder as the first argument" >&2; exit 2; }
+mkdir -p "$OUT"
+# 1. in-vivo-like simulated scenes (tissue layers, fascia, veins beside the artery)
+if [ ! -f "$OUT/sim/dataset.json" ]; then
+  "$BIN/usseg-data" simulate --out "$OUT/sim" --scene anatomy --n "$PRE_FRAMES" --seed 11 --workers 2 \
+    --radius-mm 2.5:5.5 --gain-db=-20:4 --dynamic-range-db 55:95 --tilt-deg 0:25 --quiet
+fi
+# 2. pre-train the real-time U-Net on them
+[ -f "$OUT/pretrain/last.pt" ] || "$BIN/usseg-train" --data "$OUT/sim" --out "$OUT/pretrain" --max-minutes "$PRE_MIN" --seed "$SEED"
+# 3. fine-tune on the real recordings (every frame; the validation split only monitors)
+[ -f "$OUT/finetune/last.pt" ] || "$BIN/usseg-train" --data "$DATA" --out "$OUT/finetune" --init "$OUT/pretrain/best.pt" \
+  --split frame --max-steps "$FT_STEPS" --val-every 100 --seed "$SEED"
+# 4. export (verified against PyTorch) and score on the training recordings (optimistic by construction)
+"$BIN/usseg-export" onnx --checkpoint "$OUT/finetune/last.pt" --out "$OUT/carotid.onnx"
+"$BIN/usseg-eval" segment --model "$OUT/carotid.onnx" --data "$DATA" --json "$OUT/eval_training_data.json" --no-progress
+echo "model: $OUT/carotid.onnx"
