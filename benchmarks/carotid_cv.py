@@ -70,9 +70,8 @@ def main() -> int:
                                 ",".join(hold), "--split", "frame", "--max-steps", str(a.steps), "--val-every", "100",
                                 "--seed", "0", "--no-progress", *init, *extra], check=True, stdout=log,
                                stderr=subprocess.STDOUT)
-        # research runs: a looser export check (the shipped model keeps the 1e-4 default)
         subprocess.run([str(exe / "usseg-export"), "onnx", "--checkpoint", str(run / a.checkpoint), "--out",
-                        str(run / "model.onnx"), "--tolerance", "1e-3"], check=True, stdout=subprocess.DEVNULL)
+                        str(run / "model.onnx"), "--verify-data", str(a.data)], check=True, stdout=subprocess.DEVNULL)
         subprocess.run([str(exe / "usseg-eval"), "segment", "--model", str(run / "model.onnx"), "--data", str(a.data),
                         "--groups", ",".join(hold), "--json", str(run / "heldout.json"), "--no-progress"],
                        check=True, stdout=subprocess.DEVNULL)

@@ -18,7 +18,7 @@ echo "== 2/4 train the real-time U-Net for $TRAIN_MIN min"
 if [ -f "$OUT/run/last.pt" ]; then RESUME=--resume; else RESUME=; fi
 usseg-train --data "$OUT/data" --out "$OUT/run" --preset realtime --max-minutes "$TRAIN_MIN" --seed 0 $RESUME
 echo "== 3/4 export to ONNX (self-verified against PyTorch)"
-usseg-export onnx --checkpoint "$OUT/run/best.pt" --out "$OUT/model.onnx"
+usseg-export onnx --checkpoint "$OUT/run/best.pt" --out "$OUT/model.onnx" --verify-data "$OUT/data"
 echo "== 4/4 closed-loop phantom scans with the model in the loop"
 usseg-eval closed-loop --model "$OUT/model.onnx" --protocol phantom --initial-error-deg 0,30 \
     --repeats "$REPEATS" --length-mm "$LENGTH" --steady-start-s 2 --workers "$WORKERS" --seed 0 --out "$OUT/closed_loop"

@@ -31,7 +31,9 @@ fi
 # 3. fine-tune on the real recordings (every frame; the validation split only monitors)
 [ -f "$OUT/finetune/last.pt" ] || "$BIN/usseg-train" --data "$DATA" --out "$OUT/finetune" --init "$OUT/pretrain/best.pt" \
   --split frame --max-steps "$FT_STEPS" --val-every 100 --seed "$SEED"
-# 4. export (verified against PyTorch) and score on the training recordings (optimistic by construction)
-"$BIN/usseg-export" onnx --checkpoint "$OUT/finetune/last.pt" --out "$OUT/carotid.onnx"
+# 4. export, verified against PyTorch on real frames (the synthetic default includes near-constant
+#    frames where fp32 GroupNorm alone differs by ~1e-4 for a net with |logits| ~ 60), and score on
+#    the training recordings (optimistic by construction)
+"$BIN/usseg-export" onnx --checkpoint "$OUT/finetune/last.pt" --out "$OUT/carotid.onnx" --verify-data "$DATA"
 "$BIN/usseg-eval" segment --model "$OUT/carotid.onnx" --data "$DATA" --json "$OUT/eval_training_data.json" --no-progress
 echo "model: $OUT/carotid.onnx"
