@@ -6,8 +6,11 @@ Every frame goes through ``usseg.inference.SegmentationModel`` (the runtime
 the robot uses: resize to the network, threshold, blob selection), at the
 frame's own size. Frames of one recording are segmented in order (the
 manifest's ``frame_index``, else the natural order of the names) and keep the
-blob nearest the previous frame's vessel, as the paper does (``--track none``:
-every frame alone, largest blob). Reports Dice mean ± SD, IoU, HD95 and ASSD in mm (the
+blob nearest the previous frame's vessel, as the paper does; the first frame
+keeps the blob nearest the recording's median largest-blob centroid, and only
+blobs at least half as large as the largest compete (frames in a folder are
+sparse samples, not a 50 fps stream); ``--track none``: every frame alone,
+largest blob. Reports Dice mean ± SD, IoU, HD95 and ASSD in mm (the
 conventions of ``usseg.metrics``), per-recording means when the manifest names
 recordings (dataset.json rows or a manifest.csv ``sequence`` column), the
 median and p95 latency per frame (whole wrapper call, after warm-up), a
@@ -133,13 +136,26 @@ def evaluate(model: SegmentationModel, data: Path, spacing_mm=None, groups_filte
     warm = load_pair(index, names[0])[0]
     for _ in range(3):
         model.segment(warm)
+    start: dict[str, tuple | None] = {}
+    if track:
+        # frames in a folder are sparse samples of a recording, not a 50 fps stream: a small false
+        # blob can lie nearer the previous vessel than the vessel itself
+        model.track_min_area_ratio = 0.5
+        # where each recording's tracking starts: the median centroid of every frame's largest blob,
+        # so one frame whose largest blob is another vessel cannot capture the whole recording
+        cents: dict[str, list] = {}
+        for name in names:
+            c = model.segment(load_pair(index, name)[0]).centroid_uv
+            if c is not None:
+                cents.setdefault(groups[name], []).append(c)
+        start = {g: tuple(float(x) for x in np.median(np.asarray(v), axis=0)) for g, v in cents.items()}
     rows, scores, keep = [], [], []
     spacing_source = set()
     prev, prev_group = None, None
     for name in tqdm(names, desc="segment", disable=not progress, mininterval=2):
         image, ref = load_pair(index, name)
         if groups[name] != prev_group:
-            prev, prev_group = None, groups[name]
+            prev, prev_group = start.get(groups[name]), groups[name]
         prev_of[name] = prev if track else None
         t0 = time.perf_counter()
         seg = model.segment(image, prev_of[name])

@@ -100,3 +100,19 @@ def test_bad_model_files(tmp_path):
         if "CUDAExecutionProvider" in ort.get_available_providers():
             raise UsageError("cuda present; nothing to check")
         SegmentationModel(make_dark_is_vessel_onnx(tmp_path / "ok.onnx"), device="cuda")
+
+
+def test_select_blob_area_gate_for_sparse_frames():
+    """Nearest-to-previous wins (the paper's rule); with min_area_ratio only blobs at least that
+    share of the largest compete, so a speck beside the last position cannot capture the track."""
+    import cv2
+
+    from usseg.inference import select_blob
+
+    b = np.zeros((64, 64), np.uint8)
+    cv2.circle(b, (10, 10), 2, 1, -1)   # speck near the previous vessel
+    cv2.circle(b, (40, 40), 10, 1, -1)  # the vessel, moved
+    m, c, n = select_blob(b, (12, 12))
+    assert n == 2 and c[0] < 20
+    m, c, n = select_blob(b, (12, 12), min_area_ratio=0.5)
+    assert c[0] == pytest.approx(40, abs=0.5) and m[40, 40] == 1

@@ -61,13 +61,17 @@ class Segmentation:
 
 
 def select_blob(
-    binary: np.ndarray, previous_centroid_uv: tuple[float, float] | None = None, min_area_px: int = 0
+    binary: np.ndarray, previous_centroid_uv: tuple[float, float] | None = None, min_area_px: int = 0,
+    min_area_ratio: float = 0.0,
 ) -> tuple[np.ndarray, tuple[float, float] | None, int]:
     """(selected-blob mask, its centroid (u, v) or None, number of blobs).
 
     8-connected components of ``binary``; blobs smaller than ``min_area_px`` are
-    ignored. The blob whose centroid is closest to ``previous_centroid_uv`` wins;
-    with no previous centroid, the largest.
+    ignored. The blob whose centroid is closest to ``previous_centroid_uv`` wins
+    (the paper's rule), among the blobs at least ``min_area_ratio`` times as
+    large as the largest (0: all; for sparse frames of a recording, where the
+    previous vessel may be far and a small false blob near it); with no
+    previous centroid, the largest.
     """
     binary = (np.asarray(binary) > 0).astype(np.uint8)
     n, labels, stats, cents = cv2.connectedComponentsWithStats(binary, connectivity=8)
@@ -76,7 +80,9 @@ def select_blob(
         return np.zeros_like(binary), None, 0
     if previous_centroid_uv is not None:
         pu, pv = float(previous_centroid_uv[0]), float(previous_centroid_uv[1])
-        best = min(ids, key=lambda i: (cents[i][0] - pu) ** 2 + (cents[i][1] - pv) ** 2)
+        a_max = max(stats[i, cv2.CC_STAT_AREA] for i in ids)
+        cand = [i for i in ids if stats[i, cv2.CC_STAT_AREA] >= min_area_ratio * a_max]
+        best = min(cand, key=lambda i: (cents[i][0] - pu) ** 2 + (cents[i][1] - pv) ** 2)
     else:
         best = max(ids, key=lambda i: stats[i, cv2.CC_STAT_AREA])
     mask = (labels == best).astype(np.uint8)
@@ -157,6 +163,8 @@ class SegmentationModel:
         if not 0.0 < self.threshold < 1.0:
             raise UsageError(f"threshold {self.threshold}: must be in (0, 1)")
         self.min_area_px = int(min_area_px)
+        # select_blob: tracked blobs must be at least this share of the largest (0: the paper's rule)
+        self.track_min_area_ratio = 0.0
         available = ort.get_available_providers()
         if device == "cuda" and "CUDAExecutionProvider" not in available:
             raise UsageError("device 'cuda' requested but onnxruntime has no CUDAExecutionProvider; use --device cpu")
@@ -217,7 +225,7 @@ class SegmentationModel:
         prob = prob_net if prob_net.shape == (h, w) else cv2.resize(prob_net, (w, h), interpolation=cv2.INTER_LINEAR)
         prob = np.clip(prob, 0.0, 1.0).astype(np.float32)
         all_blobs = (prob > self.threshold).astype(np.uint8)
-        mask, centroid, n = select_blob(all_blobs, previous_centroid_uv, self.min_area_px)
+        mask, centroid, n = select_blob(all_blobs, previous_centroid_uv, self.min_area_px, self.track_min_area_ratio)
         return Segmentation(mask, all_blobs, contour_of(mask), centroid, prob, n)
 
     def segment(self, image: np.ndarray, previous_centroid_uv: tuple[float, float] | None = None) -> Segmentation:
