@@ -1,6 +1,6 @@
 """Carotid Dice on recordings a model has never seen: cross-validation by recording.
 
-    python benchmarks/carotid_cv.py --name NAME [--init CKPT | --init none] [--steps 900] [--folds 3|loro]
+    python benchmarks/carotid_cv.py --name NAME [--init CKPT | --init none] [--steps 600] [--folds 3|loro]
                                     [--data DIR] [--out outputs/carotid_cv] [-- extra usseg-train args]
 
 For every fold, trains on the other recordings (``usseg-train --holdout``,
@@ -42,7 +42,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--name", required=True)
     ap.add_argument("--init", default="none", help="checkpoint to fine-tune from, or 'none' (from scratch)")
-    ap.add_argument("--steps", type=int, default=900)
+    ap.add_argument("--steps", type=int, default=600)
     ap.add_argument("--folds", default="3", choices=["3", "loro"])
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--out", type=Path, default=Path("outputs/carotid_cv"))

@@ -6,16 +6,16 @@
 #
 # DATA: a usseg dataset folder or a real folder with images/, masks/ and a
 # manifest.csv naming recordings (default: ../shared/data/carotid_momot_dev).
-# Sizes (environment): PRE_FRAMES (1600), PRE_MIN (8 minutes), FT_STEPS (see
-# below), SEED (0). About 15 minutes on a 2-core CPU; leave-one-recording-out
+# Sizes (environment): PRE_FRAMES (1600), PRE_STEPS (1600), FT_STEPS (see
+# below), SEED (0); step budgets, so the result does not depend on machine load. About 15 minutes on a 2-core CPU; leave-one-recording-out
 # numbers in README ("Real in-vivo data") come from benchmarks/carotid_cv.py.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${1:-../shared/data/carotid_momot_dev}
 OUT=${2:-outputs/carotid}
 PRE_FRAMES=${PRE_FRAMES:-1600}
-PRE_MIN=${PRE_MIN:-8}
-FT_STEPS=${FT_STEPS:-900}
+PRE_STEPS=${PRE_STEPS:-1600}
+FT_STEPS=${FT_STEPS:-600}
 SEED=${SEED:-0}
 BIN=.venv/bin
 [ -x "$BIN/usseg-train" ] || { echo "error: run 'bash scripts/setup.sh' first (no .venv/bin/usseg-train)" >&2; exit 2; }
@@ -27,7 +27,7 @@ if [ ! -f "$OUT/sim/dataset.json" ]; then
     --radius-mm 2.5:5.5 --gain-db=-20:4 --dynamic-range-db 55:95 --tilt-deg 0:25 --quiet
 fi
 # 2. pre-train the real-time U-Net on them
-[ -f "$OUT/pretrain/last.pt" ] || "$BIN/usseg-train" --data "$OUT/sim" --out "$OUT/pretrain" --max-minutes "$PRE_MIN" --seed "$SEED"
+[ -f "$OUT/pretrain/last.pt" ] || "$BIN/usseg-train" --data "$OUT/sim" --out "$OUT/pretrain" --max-steps "$PRE_STEPS" --val-every 100 --seed "$SEED"
 # 3. fine-tune on the real recordings (every frame; the validation split only monitors)
 [ -f "$OUT/finetune/last.pt" ] || "$BIN/usseg-train" --data "$DATA" --out "$OUT/finetune" --init "$OUT/pretrain/best.pt" \
   --split frame --max-steps "$FT_STEPS" --val-every 100 --seed "$SEED"
