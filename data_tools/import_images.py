@@ -10,7 +10,6 @@ recording. Masks (same stem) are optional; bad ones are skipped with a reason.
 from __future__ import annotations
 
 import csv
-import re
 import tempfile
 from pathlib import Path
 
@@ -19,14 +18,14 @@ import numpy as np
 from tqdm import tqdm
 
 from usseg.cli_util import UsageError
-from usseg.dataset import IMAGE_EXTENSIONS
+from usseg.dataset import IMAGE_EXTENSIONS, natural_key
 
 from .crop import Cropper
 from .importing import StagedDataset, add_common_import_args, recording_from_name, safe_extract_zip, to_gray
 
 
 def _natural_key(p: Path):
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.stem)]
+    return natural_key(p.stem)
 
 
 def _list(folder: Path) -> list[Path]:

@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from usseg.atomic import atomic_write_bytes, atomic_write_json, atomic_write_png, atomic_write_text
 from usseg.cli_util import UsageError
-from usseg.dataset import load_pair, open_dataset
+from usseg.dataset import load_pair, natural_key, open_dataset
 from usseg.inference import SegmentationModel
 from usseg.metrics import recording_groups, score_frame, summarise
 
@@ -104,13 +104,6 @@ def write_sheet(path: Path, tiles: list) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def natural_key(name: str) -> list:
-    """'slice_599' before 'slice_1069': digit runs compare as numbers."""
-    import re
-
-    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
-
-
 def tracking_order(index, groups: dict, names: list[str]) -> list[str]:
     """Frames grouped by recording, each recording in acquisition order."""
     def key(n):
@@ -130,6 +123,9 @@ def evaluate(model: SegmentationModel, data: Path, spacing_mm=None, groups_filte
     if not names:
         raise UsageError(f"{data}: no frame belongs to --groups {','.join(groups_filter)}")
     track = track and len(set(groups[n] for n in names)) < len(names)
+    # frames in a folder are sparse samples of a recording, not a 50 fps stream: a small false
+    # blob can lie nearer the previous vessel than the vessel itself
+    ratio = 0.5 if track else 0.0
     if track:
         names = tracking_order(index, groups, names)
     prev_of: dict[str, tuple | None] = {}
@@ -138,9 +134,6 @@ def evaluate(model: SegmentationModel, data: Path, spacing_mm=None, groups_filte
         model.segment(warm)
     start: dict[str, tuple | None] = {}
     if track:
-        # frames in a folder are sparse samples of a recording, not a 50 fps stream: a small false
-        # blob can lie nearer the previous vessel than the vessel itself
-        model.track_min_area_ratio = 0.5
         # where each recording's tracking starts: the median centroid of every frame's largest blob,
         # so one frame whose largest blob is another vessel cannot capture the whole recording
         cents: dict[str, list] = {}
@@ -158,7 +151,7 @@ def evaluate(model: SegmentationModel, data: Path, spacing_mm=None, groups_filte
             prev, prev_group = start.get(groups[name]), groups[name]
         prev_of[name] = prev if track else None
         t0 = time.perf_counter()
-        seg = model.segment(image, prev_of[name])
+        seg = model.segment(image, prev_of[name], ratio)
         if track and seg.centroid_uv is not None:
             prev = seg.centroid_uv
         lat = (time.perf_counter() - t0) * 1e3
@@ -199,7 +192,7 @@ def evaluate(model: SegmentationModel, data: Path, spacing_mm=None, groups_filte
     tiles = []
     for k in picks:
         image, ref = load_pair(index, rows[k]["name"])
-        pred = model.segment(image, prev_of[rows[k]["name"]]).mask
+        pred = model.segment(image, prev_of[rows[k]["name"]], ratio).mask
         tiles.append(overlay(image, ref, pred, f"{rows[k]['name']}  Dice {rows[k]['dice']:.3f}"))
     return summary, rows, tiles
 

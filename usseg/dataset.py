@@ -164,6 +164,13 @@ def read_mask(path: Path) -> np.ndarray:
     )
 
 
+def natural_key(name: str) -> list:
+    """Sort key: 'slice_599' before 'slice_1069' (digit runs compare as numbers)."""
+    import re
+
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
+
+
 def resize_pair(image: np.ndarray, mask: np.ndarray, size_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """Resize to (H, W): area-averaged image, mask by area fraction >= 0.5."""
     h, w = size_hw

@@ -163,8 +163,6 @@ class SegmentationModel:
         if not 0.0 < self.threshold < 1.0:
             raise UsageError(f"threshold {self.threshold}: must be in (0, 1)")
         self.min_area_px = int(min_area_px)
-        # select_blob: tracked blobs must be at least this share of the largest (0: the paper's rule)
-        self.track_min_area_ratio = 0.0
         available = ort.get_available_providers()
         if device == "cuda" and "CUDAExecutionProvider" not in available:
             raise UsageError("device 'cuda' requested but onnxruntime has no CUDAExecutionProvider; use --device cpu")
@@ -220,18 +218,20 @@ class SegmentationModel:
             logits = np.concatenate([self.session.run([self._out], {self._in: b[None]})[0] for b in batch])
         return [(1.0 / (1.0 + np.exp(-lg[0].astype(np.float32)))).astype(np.float32) for lg in logits]
 
-    def _finish(self, prob_net: np.ndarray, shape_hw: tuple[int, int], previous_centroid_uv) -> Segmentation:
+    def _finish(self, prob_net: np.ndarray, shape_hw: tuple[int, int], previous_centroid_uv,
+                min_area_ratio: float = 0.0) -> Segmentation:
         h, w = shape_hw
         prob = prob_net if prob_net.shape == (h, w) else cv2.resize(prob_net, (w, h), interpolation=cv2.INTER_LINEAR)
         prob = np.clip(prob, 0.0, 1.0).astype(np.float32)
         all_blobs = (prob > self.threshold).astype(np.uint8)
-        mask, centroid, n = select_blob(all_blobs, previous_centroid_uv, self.min_area_px, self.track_min_area_ratio)
+        mask, centroid, n = select_blob(all_blobs, previous_centroid_uv, self.min_area_px, min_area_ratio)
         return Segmentation(mask, all_blobs, contour_of(mask), centroid, prob, n)
 
-    def segment(self, image: np.ndarray, previous_centroid_uv: tuple[float, float] | None = None) -> Segmentation:
+    def segment(self, image: np.ndarray, previous_centroid_uv: tuple[float, float] | None = None,
+                min_area_ratio: float = 0.0) -> Segmentation:
         """Segment one uint8 frame of any size; results at the frame's size."""
         prob = self.probabilities([image])[0]
-        return self._finish(prob, np.asarray(image).shape[:2], previous_centroid_uv)
+        return self._finish(prob, np.asarray(image).shape[:2], previous_centroid_uv, min_area_ratio)
 
     def segment_batch(
         self, images: list[np.ndarray], previous_centroids_uv: list | None = None
