@@ -72,3 +72,26 @@ def test_worker_count_does_not_change_augmentation():
 def test_preview_sheet(tmp_path):
     out = preview_sheet(pairs(2), tmp_path / "p.png")
     assert out.stat().st_size > 10_000
+
+
+def test_affine_range_moves_the_vessel_and_fills_with_no_echo():
+    """Shift / scale come from the config (few recordings need wide ranges); uncovered area is black, unlabelled."""
+    img = np.full((64, 64), 120, np.uint8)
+    msk = np.zeros_like(img)
+    msk[28:36, 28:36] = 1
+
+    def centroid_spread(cfg):
+        aug = UltrasoundAugment(cfg, seed=0, only="affine")
+        cs, fills = [], []
+        for k in range(60):
+            a, m = aug(img, msk, key=(0, k))
+            assert m.sum() > 0
+            assert set(np.unique(a)) <= set(range(0, 121))  # no mirrored or invented tissue
+            cs.append(np.argwhere(m).mean(0))
+            fills.append((a == 0).mean())
+        return np.ptp(np.array(cs), axis=0), np.array(fills)
+
+    narrow, _ = centroid_spread(AugmentConfig(max_translate=0.02, scale_range=(1.0, 1.0), max_rotate_deg=0.0))
+    wide, fills = centroid_spread(AugmentConfig(max_translate=0.2, scale_range=(0.7, 1.3), max_rotate_deg=0.0))
+    assert (narrow <= 0.04 * 64 + 1).all() and (wide > 0.25 * 64).all()
+    assert (fills > 0.05).mean() > 0.5  # where the shifted image leaves the frame: no echo

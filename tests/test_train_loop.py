@@ -80,6 +80,19 @@ def test_refuses_to_clobber_or_resume_with_other_config(data, tmp_path, capsys):
     assert (run / "last.pt").read_bytes() == before
 
 
+def test_resume_of_a_run_that_predates_new_options(data, tmp_path):
+    """A config.json / checkpoint without the newer keys resumes as if they had their defaults."""
+    run = tmp_path / "run"
+    assert train(["--data", data, "--out", run, "--max-steps", 2, *TINY]) == 0
+    ckpt = torch.load(run / "last.pt", weights_only=True)
+    for k in ("p_affine", "affine_translate", "affine_scale"):
+        del ckpt["config"][k]
+    torch.save(ckpt, run / "last.pt")
+    assert train(["--data", data, "--out", run, "--max-steps", 4, "--resume", *TINY]) == 0
+    assert torch.load(run / "last.pt", weights_only=True)["step"] == 4
+    assert train(["--data", data, "--out", run, "--max-steps", 6, "--resume", "--affine", "0.8,0.2,0.7:1.3", *TINY]) == 2
+
+
 def test_bad_inputs_one_line_errors(data, tmp_path, capsys):
     from usseg.dataset import write_frame
 
@@ -104,6 +117,8 @@ def test_bad_inputs_one_line_errors(data, tmp_path, capsys):
         (["--data", data, "--max-steps", 1, "--preset", "gigantic"], "unknown preset"),
         (["--data", data, "--max-steps", 1, "--init", corrupt], "bad.pt"),
         (["--data", data], "run length"),
+        (["--data", data, "--max-steps", 1, "--affine", "0.5,0.2"], "--affine"),
+        (["--data", data, "--max-steps", 1, "--affine", "0.5,0.7,0.9:1.1"], "SHIFT < 0.5"),
     ]
     for extra, msg in cases:
         args = ["--out", tmp_path / "o", "--input-size", "32x32", "--no-progress", *extra]

@@ -19,7 +19,8 @@ Ultrasound-specific transforms (the skin is always on top: no vertical flip):
                     vessel flattened (a monotone vertical warp, strongest at top)
 * ``gamma``         grey-level gamma (albumentations RandomGamma)
 * ``hflip``         horizontal flip (albumentations HorizontalFlip)
-* ``affine``        small shift / scale / rotation (albumentations Affine)
+* ``affine``        shift / scale / rotation (albumentations Affine; no echo, black, where
+                    the shifted image leaves the frame)
 """
 
 from __future__ import annotations
@@ -50,6 +51,8 @@ class AugmentConfig:
     p_hflip: float = 0.5
     p_affine: float = 0.4
     max_rotate_deg: float = 8.0
+    max_translate: float = 0.06  # +- fraction of the image size, each axis
+    scale_range: tuple[float, float] = (0.9, 1.1)
 
 
 def gain_tgc(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig) -> Pair:
@@ -128,8 +131,8 @@ class UltrasoundAugment:
         }
         self._albu = {
             "affine": A.Compose(
-                [A.Affine(translate_percent=(-0.06, 0.06), scale=(0.9, 1.1), rotate=(-cfg.max_rotate_deg, cfg.max_rotate_deg),
-                          border_mode=cv2.BORDER_REFLECT_101, interpolation=cv2.INTER_LINEAR,
+                [A.Affine(translate_percent=(-cfg.max_translate, cfg.max_translate), scale=tuple(cfg.scale_range), rotate=(-cfg.max_rotate_deg, cfg.max_rotate_deg),
+                          border_mode=cv2.BORDER_CONSTANT, fill=0, fill_mask=0, interpolation=cv2.INTER_LINEAR,
                           mask_interpolation=cv2.INTER_NEAREST, p=1.0)], seed=0),
             "hflip": A.Compose([A.HorizontalFlip(p=1.0)], seed=0),
             "gamma": A.Compose([A.RandomGamma(gamma_limit=tuple(int(g * 100) for g in cfg.gamma_range), p=1.0)], seed=0),

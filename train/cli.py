@@ -28,6 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--holdout", default="", metavar="REC[,REC]", help="recordings to leave out entirely (leave-one-out tests)")
     g.add_argument("--input-size", default="256x256", metavar="HxW", help="network input size (default 256x256)")
     g.add_argument("--no-augment", action="store_true", help="train without augmentation")
+    g.add_argument("--affine", default="0.4,0.06,0.9:1.1", metavar="P,SHIFT,LO:HI",
+                   help="geometric augmentation: probability, +- shift as a fraction of the image, scale range "
+                        "(default 0.4,0.06,0.9:1.1; few real recordings want more, e.g. 0.8,0.2,0.7:1.3)")
     g.add_argument("--workers", type=int, default=0, help="DataLoader workers (default 0: 2-core machines)")
     m = p.add_argument_group("model")
     m.add_argument("--preset", default=None, help=f"network preset: {', '.join(sorted(PRESETS))} "
@@ -62,6 +65,18 @@ def parse_hw(text: str) -> tuple[int, int]:
     return h, w
 
 
+def parse_affine(text: str) -> tuple[float, float, tuple[float, float]]:
+    try:
+        p, shift, scale = text.split(",")
+        lo, hi = (float(v) for v in scale.split(":"))
+        p, shift = float(p), float(shift)
+    except ValueError:
+        raise UsageError(f"--affine {text!r}: expected P,SHIFT,LO:HI, e.g. 0.8,0.2,0.7:1.3") from None
+    if not (0 <= p <= 1 and 0 <= shift < 0.5 and 0 < lo <= hi):
+        raise UsageError(f"--affine {text!r}: need 0 <= P <= 1, 0 <= SHIFT < 0.5 and 0 < LO <= HI")
+    return p, shift, (lo, hi)
+
+
 def config_from_args(args):
     from .trainer import TrainConfig
 
@@ -69,6 +84,7 @@ def config_from_args(args):
         raise UsageError("give a run length: --epochs N, --max-steps N or --max-minutes M")
     if not 0.0 <= args.final_decay < 1.0:
         raise UsageError(f"--final-decay {args.final_decay}: must be within [0, 1)")
+    p_affine, shift, scale = parse_affine(args.affine)
     preset = args.preset or ("from-init" if args.init else "realtime")
     if preset != "from-init" and preset not in PRESETS:
         raise UsageError(f"unknown preset {preset!r}; choose one of {', '.join(sorted(PRESETS))}")
@@ -79,6 +95,7 @@ def config_from_args(args):
         epochs=args.epochs, max_steps=args.max_steps, max_minutes=args.max_minutes, val_every=args.val_every,
         val_fraction=args.val_fraction, split=args.split,
         holdout=tuple(h for h in args.holdout.split(",") if h), seed=args.seed, augment=not args.no_augment,
+        p_affine=p_affine, affine_translate=shift, affine_scale=scale,
         workers=args.workers, amp=not args.no_amp, device=args.device,
         init=str(args.init) if args.init else None, progress=not args.no_progress,
     )

@@ -83,6 +83,11 @@ class TrainConfig:
     holdout: tuple[str, ...] = ()
     seed: int = 0
     augment: bool = True
+    # geometric augmentation: with few recordings the vessel sits at a few places and sizes,
+    # and a net trained on them learns that position as a cue (see README, carotid)
+    p_affine: float = 0.4
+    affine_translate: float = 0.06
+    affine_scale: tuple[float, float] = (0.9, 1.1)
     workers: int = 0
     amp: bool = True  # only used on CUDA
     device: str = "auto"
@@ -93,18 +98,23 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["data"], d["input_hw"], d["holdout"] = list(self.data), list(self.input_hw), list(self.holdout)
+        d["affine_scale"] = list(self.affine_scale)
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
         d = {k: v for k, v in d.items() if k in {f.name for f in fields(cls)}}
         d["data"], d["input_hw"], d["holdout"] = tuple(d["data"]), tuple(d["input_hw"]), tuple(d.get("holdout", ()))
+        if "affine_scale" in d:
+            d["affine_scale"] = tuple(d["affine_scale"])
         return cls(**d)
 
 
 def config_differences(a: dict, b: dict) -> list[str]:
+    """Keys that differ; a key a run predates counts as its default (runs of older versions still resume)."""
+    defaults = TrainConfig(data=(), out="").to_dict()
     keys = (set(a) | set(b)) - RESUMABLE_CHANGES
-    return sorted(k for k in keys if a.get(k) != b.get(k))
+    return sorted(k for k in keys if a.get(k, defaults.get(k)) != b.get(k, defaults.get(k)))
 
 
 @dataclass
@@ -163,7 +173,7 @@ class Trainer:
             ckpt = load_checkpoint(last)
             diffs = config_differences(ckpt.get("config", {}), self.cfg.to_dict())
             if diffs:
-                old = ckpt.get("config", {})
+                old = {**TrainConfig(data=(), out="").to_dict(), **ckpt.get("config", {})}
                 shown = ", ".join(f"{k}: {old.get(k)!r} -> {self.cfg.to_dict().get(k)!r}" for k in diffs[:4])
                 raise UsageError(f"{last}: --resume with a different config ({shown}); use the original options or a new --out")
             return ckpt
@@ -227,11 +237,12 @@ class Trainer:
         if not train_store.masks.any():
             roots = ", ".join(str(idx.root) for idx in indices)
             raise UsageError(f"{roots}: no vessel in any training mask (all masks empty); check the masks/ folder")
-        augment = UltrasoundAugment(AugmentConfig(), seed=cfg.seed) if cfg.augment else None
+        aug_cfg = AugmentConfig(p_affine=cfg.p_affine, max_translate=cfg.affine_translate, scale_range=cfg.affine_scale)
+        augment = UltrasoundAugment(aug_cfg, seed=cfg.seed) if cfg.augment else None
         if di.main and resume_ckpt is None and cfg.augment:
             picks = np.linspace(0, len(train_store.images) - 1, min(4, len(train_store.images))).astype(int)
             preview_sheet([(train_store.images[k], train_store.masks[k]) for k in picks], self.out / "augment_preview.png",
-                          seed=cfg.seed)
+                          aug_cfg, seed=cfg.seed)
         train_ds = AugmentedFrames(train_store, augment)
 
         model = UNet(mcfg).to(device)
