@@ -1,10 +1,12 @@
 """Carotid Dice on recordings a model has never seen: cross-validation by recording.
 
-    python benchmarks/carotid_cv.py --name NAME [--init CKPT | --init none] [--steps 600] [--folds 3|loro]
-                                    [--data DIR] [--out outputs/carotid_cv] [-- extra usseg-train args]
+    python benchmarks/carotid_cv.py --name NAME [--init CKPT | --init none] [--steps 1200] [--folds 3|loro]
+                                    [--affine 0.8,0.2,0.7:1.3] [--data DIR] [--out outputs/carotid_cv]
+                                    [-- extra usseg-train args]
 
 For every fold, trains on the other recordings (``usseg-train --holdout``,
-every frame of them: ``--split frame``), exports the last checkpoint to ONNX
+every frame of them: ``--split frame``; the fine-tuning step budget and
+``--affine`` of ``scripts/train_carotid.sh`` by default), exports the last checkpoint to ONNX
 and scores the held-out recordings with ``usseg-eval segment`` (blob tracking
 within a recording, as the paper). Runs are step-budgeted, so the numbers do
 not depend on machine load. ``--folds 3`` (default) uses three fixed groups
@@ -42,7 +44,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--name", required=True)
     ap.add_argument("--init", default="none", help="checkpoint to fine-tune from, or 'none' (from scratch)")
-    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--steps", type=int, default=1200)
+    ap.add_argument("--affine", default="0.8,0.2,0.7:1.3", help="usseg-train --affine (default: the recipe's)")
     ap.add_argument("--folds", default="3", choices=["3", "loro"])
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--out", type=Path, default=Path("outputs/carotid_cv"))
@@ -68,7 +71,7 @@ def main() -> int:
             with open(root / f"fold{k}_train.log", "w") as log:
                 subprocess.run([str(exe / "usseg-train"), "--data", str(a.data), "--out", str(run), "--holdout",
                                 ",".join(hold), "--split", "frame", "--max-steps", str(a.steps), "--val-every", "100",
-                                "--seed", "0", "--no-progress", *init, *extra], check=True, stdout=log,
+                                "--seed", "0", "--no-progress", "--affine", a.affine, *init, *extra], check=True, stdout=log,
                                stderr=subprocess.STDOUT)
         subprocess.run([str(exe / "usseg-export"), "onnx", "--checkpoint", str(run / a.checkpoint), "--out",
                         str(run / "model.onnx"), "--verify-data", str(a.data)], check=True, stdout=subprocess.DEVNULL)
@@ -80,7 +83,7 @@ def main() -> int:
                 dice.setdefault(r["recording"], []).append(float(r["dice"]))
     per = {r: float(np.mean(v)) for r, v in sorted(dice.items())}
     every = np.concatenate([np.asarray(v) for v in dice.values()])
-    summary = {"name": a.name, "init": a.init, "steps": a.steps, "folds": folds, "train_args": extra,
+    summary = {"name": a.name, "init": a.init, "steps": a.steps, "affine": a.affine, "folds": folds, "train_args": extra,
                "checkpoint": a.checkpoint, "dice_per_recording": per, "n_per_recording": {r: len(v) for r, v in dice.items()},
                "dice_mean_of_recordings": float(np.mean(list(per.values()))), "dice_frame_weighted": float(every.mean()),
                "dice_sd_frames": float(every.std(ddof=1))}

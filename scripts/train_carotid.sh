@@ -6,8 +6,9 @@
 #
 # DATA: a usseg dataset folder or a real folder with images/, masks/ and a
 # manifest.csv naming recordings (default: ../shared/data/carotid_momot_dev).
-# Sizes (environment): PRE_FRAMES (1600), PRE_STEPS (1600), FT_STEPS (see
-# below), SEED (0); step budgets, so the result does not depend on machine load. About 15 minutes on a 2-core CPU; leave-one-recording-out
+# Sizes (environment): PRE_FRAMES (1600), PRE_STEPS (1600), FT_STEPS (1200),
+# FT_AFFINE (0.8,0.2,0.7:1.3, usseg-train --affine), SEED (0); step budgets, so
+# the result does not depend on machine load. About 15 minutes on a 2-core CPU; leave-one-recording-out
 # numbers in README ("Real in-vivo data") come from benchmarks/carotid_cv.py.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -15,8 +16,9 @@ DATA=${1:-../shared/data/carotid_momot_dev}
 OUT=${2:-outputs/carotid}
 PRE_FRAMES=${PRE_FRAMES:-1600}
 PRE_STEPS=${PRE_STEPS:-1600}
-FT_STEPS=${FT_STEPS:-600}
+FT_STEPS=${FT_STEPS:-1200}
 SEED=${SEED:-0}
+FT_AFFINE=${FT_AFFINE:-0.8,0.2,0.7:1.3}
 BIN=.venv/bin
 [ -x "$BIN/usseg-train" ] || { echo "error: run 'bash scripts/setup.sh' first (no .venv/bin/usseg-train)" >&2; exit 2; }
 [ -d "$DATA/images" ] || { echo "error: $DATA: no images/ folder; give a dataset folder as the first argument" >&2; exit 2; }
@@ -28,9 +30,11 @@ if [ ! -f "$OUT/sim/dataset.json" ]; then
 fi
 # 2. pre-train the real-time U-Net on them
 [ -f "$OUT/pretrain/last.pt" ] || "$BIN/usseg-train" --data "$OUT/sim" --out "$OUT/pretrain" --max-steps "$PRE_STEPS" --val-every 100 --seed "$SEED"
-# 3. fine-tune on the real recordings (every frame; the validation split only monitors)
+# 3. fine-tune on the real recordings (every frame; the validation split only monitors), with wide
+#    shifts and scales: a handful of recordings show the artery at a handful of places, and a net
+#    fine-tuned on them with the default +-6 % takes any dark blob there for it (README, carotid)
 [ -f "$OUT/finetune/last.pt" ] || "$BIN/usseg-train" --data "$DATA" --out "$OUT/finetune" --init "$OUT/pretrain/best.pt" \
-  --split frame --max-steps "$FT_STEPS" --val-every 100 --seed "$SEED"
+  --split frame --max-steps "$FT_STEPS" --val-every 100 --seed "$SEED" --affine "$FT_AFFINE"
 # 4. export, verified against PyTorch on real frames (the synthetic default includes near-constant
 #    frames where fp32 GroupNorm alone differs by ~1e-4 for a net with |logits| ~ 60), and score on
 #    the training recordings (optimistic by construction)
