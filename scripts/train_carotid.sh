@@ -8,7 +8,7 @@
 # manifest.csv naming recordings (default: ../shared/data/carotid_momot_dev).
 # Sizes (environment): PRE_FRAMES (1600), PRE_STEPS (1600), FT_STEPS (1200),
 # FT_AFFINE (0.8,0.2,0.7:1.3, usseg-train --affine), SEED (0); step budgets, so
-# the result does not depend on machine load. About 15 minutes on a 2-core CPU; leave-one-recording-out
+# the result does not depend on machine load. About 16 minutes on a 2-core CPU; cross-validation by recording
 # numbers in README ("Real in-vivo data") come from benchmarks/carotid_cv.py.
 set -euo pipefail
 cd "$(dirname "$0")/.."
