@@ -24,13 +24,9 @@ from .crop import Cropper
 from .importing import StagedDataset, add_common_import_args, recording_from_name, safe_extract_zip, to_gray
 
 
-def _natural_key(p: Path):
-    return natural_key(p.stem)
-
-
 def _list(folder: Path) -> list[Path]:
     return sorted((p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS
-                   and not p.name.startswith(".")), key=_natural_key)
+                   and not p.name.startswith(".")), key=lambda p: natural_key(p.stem))
 
 
 def _read_groups(csv_path: Path, name_col: str, group_col: str, subject_col: str | None) -> dict[str, tuple[str, str | None]]:

@@ -110,11 +110,15 @@ class TrainConfig:
         return cls(**d)
 
 
+def with_defaults(config: dict) -> dict:
+    """A stored config with the keys its run predates at their defaults (older runs still resume)."""
+    return {**TrainConfig(data=(), out="").to_dict(), **config}
+
+
 def config_differences(a: dict, b: dict) -> list[str]:
-    """Keys that differ; a key a run predates counts as its default (runs of older versions still resume)."""
-    defaults = TrainConfig(data=(), out="").to_dict()
+    a, b = with_defaults(a), with_defaults(b)
     keys = (set(a) | set(b)) - RESUMABLE_CHANGES
-    return sorted(k for k in keys if a.get(k, defaults.get(k)) != b.get(k, defaults.get(k)))
+    return sorted(k for k in keys if a.get(k) != b.get(k))
 
 
 @dataclass
@@ -171,10 +175,10 @@ class Trainer:
             if not last.is_file():
                 raise UsageError(f"{last}: nothing to resume (no last.pt); drop --resume to start a new run")
             ckpt = load_checkpoint(last)
-            diffs = config_differences(ckpt.get("config", {}), self.cfg.to_dict())
+            old, new = with_defaults(ckpt.get("config", {})), self.cfg.to_dict()
+            diffs = config_differences(old, new)
             if diffs:
-                old = {**TrainConfig(data=(), out="").to_dict(), **ckpt.get("config", {})}
-                shown = ", ".join(f"{k}: {old.get(k)!r} -> {self.cfg.to_dict().get(k)!r}" for k in diffs[:4])
+                shown = ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in diffs[:4])
                 raise UsageError(f"{last}: --resume with a different config ({shown}); use the original options or a new --out")
             return ckpt
         if last.exists() or (self.out / "best.pt").exists():

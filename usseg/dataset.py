@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -166,8 +167,6 @@ def read_mask(path: Path) -> np.ndarray:
 
 def natural_key(name: str) -> list:
     """Sort key: 'slice_599' before 'slice_1069' (digit runs compare as numbers)."""
-    import re
-
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name)]
 
 
