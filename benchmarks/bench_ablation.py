@@ -60,8 +60,15 @@ PARTS = {
     "lambda1 per rad (paper: per deg)": ({"lambda1": PAPER_LAMBDA1_PER_RAD2}, {}),
     "centring gain 0.5, per-image integral": (
         {},
-        {"centring_gain": 1.0, "integral_pos_source": "tick", "max_centring_step_mm": UNLIMITED},
-    ),
+        {
+            "centring_gain": 1.0,
+            "integral_pos_source": "tick",
+            "max_centring_step_mm": UNLIMITED,
+            "integral_pos_predict": False,
+            "integral_pos_per_s": 3.0,
+        },
+    ),  # fmt: skip
+    "predicted lateral integral, gain 6": ({}, {"integral_pos_predict": False, "integral_pos_per_s": 3.0}),
     "turn-rate limit": ({}, {"max_turn_rate_deg_s": UNLIMITED}),
     "integral action on the pose": ({}, {"integral_rot_per_s": 0.0, "integral_pos_per_s": 0.0}),
 }

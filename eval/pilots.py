@@ -48,7 +48,9 @@ class RobotPilot:
                     self.planner.start_moving(obs.T_meas)
         gated = obs.cloud_base_mm is not None and self.estimator.gated
         if not gated:  # a blob off the vessel's axis does not steer the centring either
-            self.planner.observe_centroid(obs.centroid_uv, obs.T_base_flange_acq, obs.T_flange_probe, obs.geom, dt)
+            self.planner.observe_centroid(
+                obs.centroid_uv, obs.T_base_flange_acq, obs.T_flange_probe, obs.geom, dt, T_meas=obs.T_meas
+            )
 
     @property
     def moving(self) -> bool:

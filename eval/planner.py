@@ -47,12 +47,18 @@ class PlannerParams:
     integral_rot_per_s: float = 3.0
     integral_rot_max_deg: float = 10.0
     integral_rot_band_deg: float = 3.0  # integrate only near the goal (no wind-up while turning)
-    integral_pos_per_s: float = 3.0
+    integral_pos_per_s: float = 6.0  # 3 without integral_pos_predict: 6 oscillates at 150 ms latency
     integral_pos_max_mm: float = 3.0
     # "tick": integrate the lateral error to the current pose every control period (the
     # original); "image": integrate the offset each image shows, once per image, so a
     # delayed image is not integrated again at every control tick (no hunting under latency)
     integral_pos_source: str = "image"
+    # "image" integral: subtract the probe's own lateral motion between the image's acquisition
+    # and its arrival (measured poses), so the integrator sees the offset as it is now and not as
+    # it was one latency ago (a Smith predictor on the lateral loop). Under --realism paper, 8 sweeps:
+    # e_ce 0.112 -> 0.077 mm with gain 6; at 150 / 300 ms latency gain 6 without it oscillates (1.1 mm)
+    # and gain 3 without it at 300 ms (0.54 mm), with it 0.077 / 0.076 mm (README, closed loop)
+    integral_pos_predict: bool = True
 
 
 def surface_normal_from_points(points_mm: np.ndarray) -> np.ndarray:
@@ -128,16 +134,21 @@ class PosePlanner:
         T_flange_probe: np.ndarray,
         geom: ImageGeometry,
         dt_s: float = 0.02,
+        T_meas: np.ndarray | None = None,
     ) -> None:
         """Eq. 8: the horizontal vessel centre (pixels) mapped to the base frame with the
         pose at acquisition; the probe centre is steered over that point. ``dt_s``: time since
-        the previous image (the image-driven lateral integral)."""
+        the previous image (the image-driven lateral integral); ``T_meas``: the probe pose read
+        out now (the integral's delay compensation, ``integral_pos_predict``)."""
         if centroid_uv is None:
             return
         u = float(centroid_uv[0])
         p = self.params
         if p.integral_pos_per_s > 0 and p.integral_pos_source == "image":
             off_img = (u - (geom.width_px - 1) / 2.0) * geom.spacing_x_mm
+            if p.integral_pos_predict and T_meas is not None:
+                T_acq = np.asarray(T_base_flange_acq, float) @ np.asarray(T_flange_probe, float)
+                off_img -= float(np.dot(np.asarray(T_meas, float)[:3, 3] - T_acq[:3, 3], T_acq[:3, 0]))
             lim = p.integral_pos_max_mm
             self.x_int = float(np.clip(self.x_int + p.integral_pos_per_s * off_img * dt_s, -lim, lim))
         v_mid = (geom.height_px - 1) / 2.0

@@ -42,6 +42,23 @@ def test_centring_step_moves_along_x_by_the_image_offset():
     assert np.dot(pl.target(T0, 0.01)[:3, 3] - T0[:3, 3], T0[:3, 0]) == pytest.approx(5.0)
 
 
+def test_predicted_lateral_integral_ignores_the_move_made_since_the_image():
+    """A delayed image shows the vessel 1 mm right; the probe has moved 1 mm right since: with
+    integral_pos_predict the image-driven integral sees no offset left, without it winds up."""
+    geom = ImageGeometry()
+    T0 = _start()
+    T_fp = make_transform(np.eye(3), (0, 0, 150.0))
+    T_bf_acq = T0 @ np.linalg.inv(T_fp)
+    T_now = T0.copy()
+    T_now[:3, 3] += 1.0 * T0[:3, 0]
+    u = (geom.width_px - 1) / 2 + 1.0 / geom.spacing_x_mm
+    for predict, grows in ((True, False), (False, True)):
+        pl = PosePlanner(PlannerParams(integral_pos_predict=predict), [0, 0, 1], T0)
+        for _ in range(10):
+            pl.observe_centroid((u, 100.0), T_bf_acq, T_fp, geom, dt_s=0.1, T_meas=T_now)
+        assert (abs(pl.x_int) > 0.5) is grows and (abs(pl.x_int) < 1e-9) is not grows
+
+
 def test_marching_starts_only_when_told_and_runs_at_speed():
     T0 = _start()
     pl = PosePlanner(PlannerParams(speed_mm_s=10.0), [0, 0, 1], T0)
