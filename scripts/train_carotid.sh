@@ -6,17 +6,17 @@
 #
 # DATA: a usseg dataset folder or a real folder with images/, masks/ and a
 # manifest.csv naming recordings (default: ../shared/data/carotid_momot_dev).
-# Sizes (environment): PRE_FRAMES (1600), PRE_STEPS (1600), FT_STEPS (1200),
+# Sizes (environment): PRE_FRAMES (1600), PRE_STEPS (800), FT_STEPS (600),
 # FT_AFFINE (0.8,0.2,0.7:1.3, usseg-train --affine), FT_BATCH (10), SEED (0); step budgets, so
-# the result does not depend on machine load. About 16 minutes on a 2-core CPU; cross-validation by recording
+# the result does not depend on machine load. About 9 minutes on a 2-core CPU; cross-validation by recording
 # numbers in README ("Real in-vivo data") come from benchmarks/carotid_cv.py.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DATA=${1:-../shared/data/carotid_momot_dev}
 OUT=${2:-outputs/carotid}
 PRE_FRAMES=${PRE_FRAMES:-1600}
-PRE_STEPS=${PRE_STEPS:-1600}
-FT_STEPS=${FT_STEPS:-1200}
+PRE_STEPS=${PRE_STEPS:-800}
+FT_STEPS=${FT_STEPS:-600}
 SEED=${SEED:-0}
 FT_AFFINE=${FT_AFFINE:-0.8,0.2,0.7:1.3}
 FT_BATCH=${FT_BATCH:-10}
@@ -45,10 +45,12 @@ if n_train < batch:
     sys.exit(2)
 PY
 mkdir -p "$OUT"
-# 1. in-vivo-like simulated scenes (tissue layers, fascia, veins beside the artery)
+# 1. transverse neck views (skin, fat, striated muscle, a jugular vein beside the carotid) in a random
+#    scanner look per frame, 10 % of the frames beside the artery
 if [ ! -f "$OUT/sim/dataset.json" ]; then
-  "$BIN/usseg-data" simulate --out "$OUT/sim" --scene anatomy --n "$PRE_FRAMES" --seed 11 --workers 2 \
-    --radius-mm 2.5:5.5 --gain-db=-20:4 --dynamic-range-db 55:95 --tilt-deg 0:25 --quiet
+  "$BIN/usseg-data" simulate --out "$OUT/sim" --scene neck --appearance scanner --n "$PRE_FRAMES" --frames-per-sweep 8 \
+    --seed 11 --workers 2 --radius-mm 2.5:5.5 --gain-db=-20:4 --dynamic-range-db 55:95 --tilt-deg 0:25 \
+    --no-vessel-rate 0.1 --quiet
 fi
 # 2. pre-train the real-time U-Net on them
 [ -f "$OUT/pretrain/last.pt" ] || "$BIN/usseg-train" --data "$OUT/sim" --out "$OUT/pretrain" --max-steps "$PRE_STEPS" --val-every 100 --seed "$SEED"
