@@ -40,8 +40,9 @@ def recordings(data: Path) -> list[str]:
 
 
 def train_command(threads: int) -> list[str]:
-    """usseg-train, or the same with ``threads`` torch threads (the trainer takes every core; on a crowded
-    machine one thread per run is several times faster)."""
+    """usseg-train, or the same with ``threads`` torch threads (the trainer takes every core). One thread helps
+    when other jobs hold cores; two trainings side by side on a 2-core machine were each 5.5x slower than one
+    alone (README, label efficiency), so run them one at a time."""
     if threads <= 0:
         return [str(Path(sys.executable).parent / "usseg-train")]
     shim = f"import os, sys; os.cpu_count = lambda: {threads}; from usseg.train.cli import main; main(sys.argv[1:])"
