@@ -51,6 +51,8 @@ FACTORS = {  # factor -> Realism fields taken from the paper profile
     "normal": (),  # the surface normal from three touched points instead of the known one
     "all": tuple(k for k in asdict(PAPER) if k != "profile"),
 }
+# the lateral integral before 7efbda7: driven by the offset the image shows, gain 3
+PREVIOUS_LATERAL_INTEGRAL = {"integral_pos_predict": False, "integral_pos_per_s": 3.0}
 # usseg estimator part -> the (CenterlineParams, PlannerParams) fields that set it back to the paper's method
 PARTS = {
     "circle-fitted centres": ({"centre_method": "mean"}, {}),
@@ -64,11 +66,10 @@ PARTS = {
             "centring_gain": 1.0,
             "integral_pos_source": "tick",
             "max_centring_step_mm": UNLIMITED,
-            "integral_pos_predict": False,
-            "integral_pos_per_s": 3.0,
+            **PREVIOUS_LATERAL_INTEGRAL,
         },
-    ),  # fmt: skip
-    "predicted lateral integral, gain 6": ({}, {"integral_pos_predict": False, "integral_pos_per_s": 3.0}),
+    ),
+    "predicted lateral integral, gain 6": ({}, PREVIOUS_LATERAL_INTEGRAL),
     "turn-rate limit": ({}, {"max_turn_rate_deg_s": UNLIMITED}),
     "integral action on the pose": ({}, {"integral_rot_per_s": 0.0, "integral_pos_per_s": 0.0}),
 }

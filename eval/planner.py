@@ -47,7 +47,7 @@ class PlannerParams:
     integral_rot_per_s: float = 3.0
     integral_rot_max_deg: float = 10.0
     integral_rot_band_deg: float = 3.0  # integrate only near the goal (no wind-up while turning)
-    integral_pos_per_s: float = 6.0  # 3 without integral_pos_predict: 6 oscillates at 150 ms latency
+    integral_pos_per_s: float = 6.0  # safe with integral_pos_predict only (README, closed loop)
     integral_pos_max_mm: float = 3.0
     # "tick": integrate the lateral error to the current pose every control period (the
     # original); "image": integrate the offset each image shows, once per image, so a
@@ -55,9 +55,8 @@ class PlannerParams:
     integral_pos_source: str = "image"
     # "image" integral: subtract the probe's own lateral motion between the image's acquisition
     # and its arrival (measured poses), so the integrator sees the offset as it is now and not as
-    # it was one latency ago (a Smith predictor on the lateral loop). Under --realism paper, 8 sweeps:
-    # e_ce 0.112 -> 0.077 mm with gain 6; at 150 / 300 ms latency gain 6 without it oscillates (1.1 mm)
-    # and gain 3 without it at 300 ms (0.54 mm), with it 0.077 / 0.076 mm (README, closed loop)
+    # it was one latency ago (a Smith predictor on the lateral loop; without it gain 6 oscillates
+    # at 150 ms of image latency and gain 3 at 300 ms)
     integral_pos_predict: bool = True
 
 
@@ -152,9 +151,9 @@ class PosePlanner:
             lim = p.integral_pos_max_mm
             self.x_int = float(np.clip(self.x_int + p.integral_pos_per_s * off_img * dt_s, -lim, lim))
         v_mid = (geom.height_px - 1) / 2.0
-        p = pixels_to_base_mm(np.array([[u, v_mid]]), T_base_flange_acq, T_flange_probe, geom)[0]
-        if np.all(np.isfinite(p)):
-            self.centre_point = p
+        point = pixels_to_base_mm(np.array([[u, v_mid]]), T_base_flange_acq, T_flange_probe, geom)[0]
+        if np.all(np.isfinite(point)):
+            self.centre_point = point
 
     def start_moving(self, T_meas: np.ndarray) -> None:
         self.moving = True
