@@ -2,6 +2,7 @@
 
     python benchmarks/carotid_cv.py --name NAME [--init CKPT | --init none] [--steps 1200] [--folds 3|loro]
                                     [--affine 0.8,0.2,0.7:1.3] [--data DIR] [--out outputs/carotid_cv]
+                                    [--vessel-free DIR [--train-negatives]] [--sim-free DIR]
                                     [-- extra usseg-train args]
 
 For every fold, trains on the other recordings (``usseg-train --holdout``,
@@ -14,6 +15,13 @@ of the six carotid_momot_dev recordings (90 / 36 / 51 frames); ``loro``
 leaves one recording out at a time. Prints and writes (``OUT/NAME/summary.json``,
 ``OUT/NAME/per_recording.png``) Dice per recording, their mean and the
 frame-weighted mean. An existing fold is re-scored, not re-trained.
+
+``--vessel-free DIR`` (``usseg-data vessel-free``) also reports, per
+fold, the share of the held-out recordings' vessel-free views in which the
+model reports a vessel (``--track none``); with ``--train-negatives`` the other
+recordings' views join the training data (``--holdout`` keeps the held-out
+ones out; they teach only with ``-- --loss dice_bce``). ``--sim-free DIR``
+scores a simulated vessel-free set the same way with every fold's model.
 """
 
 from __future__ import annotations
@@ -65,7 +73,17 @@ def main() -> int:
     ap.add_argument(
         "--torch-threads", type=int, default=0, help="threads per training run (0: the trainer's default, all cores)"
     )
+    ap.add_argument("--vessel-free", type=Path, default=None, metavar="DIR", help="vessel-free views by recording")
+    ap.add_argument("--train-negatives", action="store_true", help="train on the other recordings' vessel-free views")
+    ap.add_argument("--sim-free", type=Path, default=None, metavar="DIR", help="simulated vessel-free frames to score")
     a = ap.parse_args(argv)
+    if a.train_negatives and a.vessel_free is None:
+        print("error: --train-negatives needs --vessel-free DIR (usseg-data vessel-free)", file=sys.stderr)
+        return 2
+    for d in (a.vessel_free, a.sim_free):
+        if d is not None and not (d / "images").is_dir():
+            print(f"error: {d}: no images/ folder; give a dataset folder of vessel-free frames", file=sys.stderr)
+            return 2
     if not (a.data / "manifest.csv").is_file():
         print(f"error: {a.data}: no manifest.csv naming recordings (is ../shared present?)", file=sys.stderr)
         return 2
@@ -79,7 +97,9 @@ def main() -> int:
     root = a.out / a.name
     root.mkdir(parents=True, exist_ok=True)
     init = [] if a.init == "none" else ["--init", a.init]
+    negatives = ["--data", str(a.vessel_free)] if a.train_negatives else []
     dice: dict[str, list[float]] = {}
+    free: dict[str, list[dict]] = {"real": [], "sim": []}
     for k, hold in enumerate(folds):
         run = root / f"fold{k}"
         if not (run / a.checkpoint).exists():
@@ -105,6 +125,7 @@ def main() -> int:
                         "--affine",
                         a.affine,
                         *init,
+                        *negatives,
                         *extra,
                     ],
                     check=True,
@@ -145,6 +166,10 @@ def main() -> int:
         with open(run / "heldout_per_image.csv", newline="") as f:
             for r in csv.DictReader(f):
                 dice.setdefault(r["recording"], []).append(float(r["dice"]))
+        if a.vessel_free is not None:
+            free["real"].append(vessel_free_score(run, a.vessel_free, hold, "vessel_free_heldout"))
+        if a.sim_free is not None:
+            free["sim"].append(vessel_free_score(run, a.sim_free, None, "vessel_free_sim"))
     per = {r: float(np.mean(v)) for r, v in sorted(dice.items())}
     every = np.concatenate([np.asarray(v) for v in dice.values()])
     summary = {
@@ -161,6 +186,9 @@ def main() -> int:
         "dice_frame_weighted": float(every.mean()),
         "dice_sd_frames": float(every.std(ddof=1)),
     }
+    for kind, scores in free.items():
+        if scores:
+            summary[f"vessel_free_{kind}"] = pooled_false_positives(scores)
     from usseg.atomic import atomic_write_json
 
     atomic_write_json(root / "summary.json", summary)
@@ -186,7 +214,34 @@ def main() -> int:
         + f" | mean of recordings {summary['dice_mean_of_recordings']:.4f}, frame-weighted "
         f"{summary['dice_frame_weighted']:.4f} -> {root / 'summary.json'}"
     )
+    for kind in free:
+        if f"vessel_free_{kind}" in summary:
+            v = summary[f"vessel_free_{kind}"]
+            print(f"  {kind} vessel-free frames with a vessel: {v['with_vessel']} / {v['frames']} ({v['rate']:.3f})")
     return 0
+
+
+def vessel_free_score(run: Path, frames: Path, hold: list[str] | None, name: str) -> dict:
+    """How many of ``frames`` (the held-out recordings' ones, or all) the fold's model reports a vessel in."""
+    groups = [] if hold is None else ["--groups", ",".join(hold)]
+    exe = Path(sys.executable).parent
+    subprocess.run(
+        [str(exe / "usseg-eval"), "segment", "--model", str(run / "model.onnx"), "--data", str(frames), *groups,
+         "--json", str(run / f"{name}.json"), "--no-progress", "--track", "none"],
+        check=True, stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    import json
+
+    s = json.loads((run / f"{name}.json").read_text())
+    return {"rate": s["false_positive_rate"], "frames": int(s["n_vessel_free"])}
+
+
+def pooled_false_positives(scores: list[dict]) -> dict:
+    """Vessel-free frames with a vessel over every fold (held-out views are each fold's own)."""
+    frames = sum(s["frames"] for s in scores)
+    hits = int(round(sum(s["rate"] * s["frames"] for s in scores)))
+    return {"with_vessel": hits, "frames": frames, "rate": hits / frames if frames else float("nan"),
+            "per_fold": [s["rate"] for s in scores]}  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ model, blob tracking within a recording). A run already done is skipped, a kille
 one resumes. Writes ``OUT/summary.json``, ``OUT/table.md`` and
 ``OUT/label_efficiency.png``; per run ``OUT/runs/ID/`` (checkpoints, ``heldout.json``).
 
-``--vessel-free DIR`` (``benchmarks/vessel_free_crops.py``) also scores the held-out
+``--vessel-free DIR`` (``usseg-data vessel-free``) also scores the held-out
 recordings' vessel-free views (share with a vessel reported); with
 ``--train-negatives`` the training recordings' views join the fine-tuning data
 (empty masks: "no vessel here").
@@ -362,7 +362,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--torch-threads", type=int, default=0, help="threads per training run (0: the trainer's default)")
     ap.add_argument(
         "--vessel-free", type=Path, default=None, metavar="DIR",
-        help="vessel-free views by recording (benchmarks/vessel_free_crops.py): the held-out ones are scored",
+        help="vessel-free views by recording (usseg-data vessel-free): the held-out ones are scored",
     )  # fmt: skip
     ap.add_argument(
         "--train-negatives", action="store_true", help="also fine-tune on the training recordings' vessel-free views"
@@ -377,7 +377,7 @@ def main(argv: list[str]) -> int:
     if not inits or set(inits) - {"pretrained", "scratch"}:
         raise UsageError(f"--inits {a.inits!r}: expected pretrained, scratch or both")
     if a.train_negatives and a.vessel_free is None:
-        raise UsageError("--train-negatives needs --vessel-free DIR (benchmarks/vessel_free_crops.py)")
+        raise UsageError("--train-negatives needs --vessel-free DIR (usseg-data vessel-free)")
     recs = recordings_of(a.data)
     runs = plan_runs(
         recs,

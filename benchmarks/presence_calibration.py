@@ -4,7 +4,7 @@
         [--data DIR] [--sim-free DIR] [--max-fp 0.025] [--max-dice-drop 0.005] [--out OUT.json]
 
 The model runs once over the labelled recordings (``--data``) and the real vessel-free
-views (``--free``, ``benchmarks/vessel_free_crops.py``), every blob above the threshold
+views (``--free``, ``usseg-data vessel-free``), every blob above the threshold
 is measured (area as a fraction of the frame, peak probability, overlap with the
 reference), and every rule of a grid is applied to those blobs. The rule is CHOSEN on the
 model's training recordings only (``split.json``'s ``holdout`` names the others): the
@@ -138,7 +138,7 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", type=Path, required=True)
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="labelled recordings (vessel frames)")
-    ap.add_argument("--free", type=Path, required=True, help="real vessel-free views (vessel_free_crops.py)")
+    ap.add_argument("--free", type=Path, required=True, help="real vessel-free views (usseg-data vessel-free)")
     ap.add_argument("--sim-free", type=Path, default=None, help="simulated frames, those without a vessel scored")
     ap.add_argument("--split", type=Path, default=None, help="split.json of the model's training (its holdout)")
     ap.add_argument("--holdout", default="", metavar="REC[,REC]", help="held-out recordings (instead of --split)")

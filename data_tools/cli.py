@@ -18,6 +18,7 @@ COMMANDS = [
     "usseg.data_tools.stats",
     "usseg.data_tools.export_nnunet",
     "usseg.data_tools.prelabel",
+    "usseg.data_tools.vessel_free",
 ]
 DESCRIPTION = "usseg-data: make, import, annotate and check ultrasound vessel datasets"
 

@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from usseg.data_tools.cli import run as data_cli
 from usseg.dataset import write_frame, write_manifest
 
 from segfix import make_dark_is_vessel_onnx, make_dataset
@@ -77,12 +78,47 @@ def test_recipe_refuses_fewer_frames_than_a_batch_before_simulating(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-def test_vessel_free_crops_refuses_unknown_recordings(folders, tmp_path):
-    rc, err = run_script(
-        "benchmarks/vessel_free_crops.py", "--data", folders["four"], "--out", tmp_path / "vf", "--recordings", "s9"
+def test_vessel_free_refuses_unknown_recordings_and_an_existing_folder(folders, tmp_path, capsys):
+    assert (
+        data_cli(["vessel-free", "--data", str(folders["four"]), "--out", str(tmp_path / "vf"), "--recordings", "s9"])
+        == 2
     )
-    assert rc == 2 and len(err) == 1 and "--recordings s9: not recordings of" in err[0]
-    assert not (tmp_path / "vf").exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--recordings s9: not recordings of" in err[0]
+    assert not (tmp_path / "vf").exists() and not list(tmp_path.iterdir())
+    (tmp_path / "taken").mkdir()
+    assert data_cli(["vessel-free", "--data", str(folders["four"]), "--out", str(tmp_path / "taken")]) == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_vessel_free_crops_keep_clear_of_the_vessel_and_keep_their_pixels(tmp_path):
+    rng = np.random.default_rng(3)
+    src = tmp_path / "src"
+    rows = []
+    for k in range(4):
+        img = rng.integers(40, 200, (120, 160)).astype(np.uint8)
+        mask = np.zeros((120, 160), np.uint8)
+        cv2.circle(mask, (40 + 25 * k, 60), 10, 1, -1)
+        img[mask > 0] = 5
+        write_frame(src, f"f{k}", img, mask)
+        rows.append({"name": f"f{k}", "recording": "r0" if k < 2 else "r1"})
+    write_manifest(src, {}, rows)
+    assert data_cli(["vessel-free", "--data", str(src), "--out", str(tmp_path / "vf"), "--recordings", "r1"]) == 0
+    info = json.loads((tmp_path / "vf" / "dataset.json").read_text())
+    crops = info["frames"]
+    assert crops and {c["recording"] for c in crops} == {"r1"}
+    for c in crops:
+        x, y, w, h = c["box_xywh"]
+        source = cv2.imread(str(src / "images" / f"{c['source']}.png"), cv2.IMREAD_GRAYSCALE)
+        lumen = cv2.imread(str(src / "masks" / f"{c['source']}.png"), cv2.IMREAD_GRAYSCALE)
+        crop = cv2.imread(str(tmp_path / "vf" / "images" / f"{c['name']}.png"), cv2.IMREAD_GRAYSCALE)
+        empty = cv2.imread(str(tmp_path / "vf" / "masks" / f"{c['name']}.png"), cv2.IMREAD_GRAYSCALE)
+        assert np.array_equal(crop, source[y : y + h, x : x + w]) and not empty.any()
+        ys, xs = np.nonzero(lumen)
+        d = xs.max() - xs.min() + 1  # one diameter sideways, half of one up and down
+        assert (
+            x + w <= xs.min() - d or x >= xs.max() + d + 1 or y + h <= ys.min() - d // 2 or y >= ys.max() + d // 2 + 1
+        )
 
 
 def frame(disc_r: int, speck: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -135,3 +171,16 @@ def test_presence_calibration_refuses_bad_holdout(specks, holdout, says):
         "benchmarks/presence_calibration.py", "--model", model, "--data", data, "--free", free, "--holdout", holdout
     )
     assert rc == 2 and len(err) == 1 and says in err[0], err
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["--train-negatives"], "--train-negatives needs --vessel-free DIR"),
+        (["--sim-free", "nowhere"], "nowhere: no images/ folder"),
+    ],
+)
+def test_carotid_cv_refuses_negatives_without_a_folder(folders, args, says, tmp_path):
+    rc, err = run_script("benchmarks/carotid_cv.py", "--name", "x", "--data", folders["four"], "--out", tmp_path, *args)
+    assert rc == 2 and len(err) == 1 and says in err[0]
+    assert not list(tmp_path.iterdir())
