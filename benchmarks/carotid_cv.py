@@ -2,7 +2,8 @@
 
     python benchmarks/carotid_cv.py --name NAME [--init CKPT | --init none] [--steps 1200] [--folds 3|loro]
                                     [--affine 0.8,0.2,0.7:1.3] [--data DIR] [--out outputs/carotid_cv]
-                                    [--vessel-free DIR [--train-negatives]] [--sim-free DIR]
+                                    [--vessel-free DIR [--train-negatives [--negatives-steps 150]
+                                    [--negatives-extra DIR]]] [--sim-free DIR]
                                     [-- extra usseg-train args]
 
 For every fold, trains on the other recordings (``usseg-train --holdout``,
@@ -18,10 +19,12 @@ frame-weighted mean. An existing fold is re-scored, not re-trained.
 
 ``--vessel-free DIR`` (``usseg-data vessel-free``) also reports, per
 fold, the share of the held-out recordings' vessel-free views in which the
-model reports a vessel (``--track none``); with ``--train-negatives`` the other
-recordings' views join the training data (``--holdout`` keeps the held-out
-ones out; they teach only with ``-- --loss dice_bce``). ``--sim-free DIR``
-scores a simulated vessel-free set the same way with every fold's model.
+model reports a vessel (``--track none``). ``--train-negatives`` adds the
+recipe's last stage to every fold: ``--negatives-steps`` (150) of dice + BCE at
+lr 3e-4 on the fold's training recordings, their vessel-free views
+(``--holdout`` keeps the held-out ones out) and ``--negatives-extra DIR``
+(e.g. simulated vessel-free frames). ``--sim-free DIR`` scores a simulated
+vessel-free set the same way with every fold's model.
 """
 
 from __future__ import annotations
@@ -74,7 +77,15 @@ def main() -> int:
         "--torch-threads", type=int, default=0, help="threads per training run (0: the trainer's default, all cores)"
     )
     ap.add_argument("--vessel-free", type=Path, default=None, metavar="DIR", help="vessel-free views by recording")
-    ap.add_argument("--train-negatives", action="store_true", help="train on the other recordings' vessel-free views")
+    ap.add_argument(
+        "--train-negatives",
+        action="store_true",
+        help="then fine-tune on the other recordings' frames and vessel-free views with dice + BCE (the recipe's stage)",
+    )
+    ap.add_argument("--negatives-steps", type=int, default=150, help="steps of that stage (default 150)")
+    ap.add_argument(
+        "--negatives-extra", type=Path, action="append", default=[], metavar="DIR", help="more negatives (repeatable)"
+    )
     ap.add_argument("--sim-free", type=Path, default=None, metavar="DIR", help="simulated vessel-free frames to score")
     a = ap.parse_args(argv)
     if a.train_negatives and a.vessel_free is None:
@@ -97,7 +108,6 @@ def main() -> int:
     root = a.out / a.name
     root.mkdir(parents=True, exist_ok=True)
     init = [] if a.init == "none" else ["--init", a.init]
-    negatives = ["--data", str(a.vessel_free)] if a.train_negatives else []
     dice: dict[str, list[float]] = {}
     free: dict[str, list[dict]] = {"real": [], "sim": []}
     for k, hold in enumerate(folds):
@@ -125,19 +135,21 @@ def main() -> int:
                         "--affine",
                         a.affine,
                         *init,
-                        *negatives,
                         *extra,
                     ],
                     check=True,
                     stdout=log,
                     stderr=subprocess.STDOUT,
                 )
+        final = run / a.checkpoint
+        if a.train_negatives:
+            final = negatives_stage(a, run, hold, root / f"fold{k}_negatives.log")
         subprocess.run(
             [
                 str(exe / "usseg-export"),
                 "onnx",
                 "--checkpoint",
-                str(run / a.checkpoint),
+                str(final),
                 "--out",
                 str(run / "model.onnx"),
                 "--verify-data",
@@ -180,6 +192,15 @@ def main() -> int:
         "folds": folds,
         "train_args": extra,
         "checkpoint": a.checkpoint,
+        "negatives": (
+            {
+                "vessel_free": str(a.vessel_free),
+                "extra": [str(d) for d in a.negatives_extra],
+                "steps": a.negatives_steps,
+            }
+            if a.train_negatives
+            else None
+        ),
         "dice_per_recording": per,
         "n_per_recording": {r: len(v) for r, v in dice.items()},
         "dice_mean_of_recordings": float(np.mean(list(per.values()))),
@@ -219,6 +240,23 @@ def main() -> int:
             v = summary[f"vessel_free_{kind}"]
             print(f"  {kind} vessel-free frames with a vessel: {v['with_vessel']} / {v['frames']} ({v['rate']:.3f})")
     return 0
+
+
+def negatives_stage(a: argparse.Namespace, run: Path, hold: list[str], log_path: Path) -> Path:
+    """``scripts/train_carotid.sh``'s last stage: from the fold's model, a short dice + BCE fine-tune on its
+    training recordings plus their vessel-free views (and ``--negatives-extra``) at lr 3e-4. Returns its last.pt."""
+    stage = run / "negatives"
+    if not (stage / "last.pt").exists():
+        extra_data = [x for d in [a.vessel_free, *a.negatives_extra] for x in ("--data", str(d))]
+        with open(log_path, "w") as log:
+            subprocess.run(
+                [*train_command(a.torch_threads), "--data", str(a.data), *extra_data, "--out", str(stage),
+                 "--holdout", ",".join(hold), "--split", "frame", "--init", str(run / a.checkpoint),
+                 "--max-steps", str(a.negatives_steps), "--val-every", "50", "--seed", "0", "--no-progress",
+                 "--affine", a.affine, "--lr", "3e-4", "--loss", "dice_bce"],
+                check=True, stdout=log, stderr=subprocess.STDOUT,
+            )  # fmt: skip
+    return stage / "last.pt"
 
 
 def vessel_free_score(run: Path, frames: Path, hold: list[str] | None, name: str) -> dict:

@@ -3,6 +3,7 @@ recipe: bad input is one line that says what to change, before any work; the cal
 the training recordings only."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -75,6 +76,18 @@ def test_recipe_refuses_fewer_frames_than_a_batch_before_simulating(tmp_path):
     rc, err = run_script("scripts/train_carotid.sh", few, tmp_path / "out")
     assert rc == 2 and err == [f"error: {few}: 8 frames leave 7 to fine-tune on, fewer than one batch (10); "
                                "label more frames or set FT_BATCH=7"]  # fmt: skip
+    assert not (tmp_path / "out").exists()
+
+
+def test_recipe_refuses_a_bad_negatives_budget_before_simulating(tmp_path):
+    if not (ROOT / ".venv" / "bin" / "usseg-train").exists():
+        pytest.skip("the recipe needs .venv (bash scripts/setup.sh)")
+    data = make_dataset(tmp_path / "d", n=8, n_sweeps=1)
+    p = subprocess.run(["bash", str(ROOT / "scripts/train_carotid.sh"), str(data), str(tmp_path / "out")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60, env={**os.environ, "NEG_STEPS": "-5"})  # fmt: skip
+    assert p.returncode == 2 and p.stderr.strip().splitlines() == [
+        "error: NEG_STEPS=-5: expected a whole number (0: no vessel-free stage)"
+    ]
     assert not (tmp_path / "out").exists()
 
 
