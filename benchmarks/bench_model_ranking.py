@@ -5,6 +5,7 @@ the loop, appearance shift on), and the rank correlation.
     python benchmarks/bench_model_ranking.py --out outputs/ranking [--budgets 40,160,640 --unit steps]
         [--preset tiny --input-size 128x128] [--frames 1200] [--initial-error-deg 0,15,30,45] [--repeats 2]
         [--length-mm 60] [--workers 2] [--realism paper|invivo] [--scenario straight|curved|distractor|...]
+        [--scene phantom|anatomy|neck|mixed] [-- extra usseg-eval closed-loop options]
 
 Steps (each skipped when its output exists, so an interrupted run continues):
 simulate a training set and a held-out test set (``usseg-data simulate``, seeds 0 and 99),
@@ -17,6 +18,9 @@ correlation of Dice against each closed-loop error (a perfect agreement is -1:
 better Dice, smaller error) and whether the best-worst spread of each error is
 larger than its sweep-to-sweep SD. Writes ranking.md / ranking.csv (with ``_REALISM_SCENARIO``
 appended for another loop world; the models and their Dice are shared between worlds).
+``--scene`` sets the simulated training and test sets' scene (default: the simulator's);
+options after ``--`` go to every closed-loop run (e.g. ``-- --appearance-scene anatomy``)
+and their loop folders carry a ``_x`` + digest suffix.
 """
 
 from __future__ import annotations
@@ -45,10 +49,23 @@ def sh(*args) -> None:
     subprocess.run(cmd, check=True)
 
 
-def prepare_data(out: Path, frames: int, workers: int) -> tuple[Path, Path]:
+def prepare_data(out: Path, frames: int, workers: int, scene: str | None = None) -> tuple[Path, Path]:
     train, test = out / "data_train", out / "data_test"
+    scene_args = ["--scene", scene] if scene else []
     if not (train / "dataset.json").is_file():
-        sh(BIN / "usseg-data", "simulate", "--out", train, "--n", frames, "--seed", 0, "--workers", workers)
+        sh(
+            BIN / "usseg-data",
+            "simulate",
+            "--out",
+            train,
+            "--n",
+            frames,
+            "--seed",
+            0,
+            "--workers",
+            workers,
+            *scene_args,
+        )
     if not (test / "dataset.json").is_file():
         sh(
             BIN / "usseg-data",
@@ -61,6 +78,7 @@ def prepare_data(out: Path, frames: int, workers: int) -> tuple[Path, Path]:
             99,
             "--workers",
             workers,
+            *scene_args,
         )
     return train, test
 
@@ -92,7 +110,12 @@ def model_for(out: Path, train: Path, budget: float, args) -> Path:
 
 def world_suffix(args: argparse.Namespace) -> str:
     """'' for the default loop world (realism paper, straight vessel), else _REALISM_SCENARIO."""
-    return "" if (args.realism, args.scenario) == ("paper", "straight") else f"_{args.realism}_{args.scenario}"
+    base = "" if (args.realism, args.scenario) == ("paper", "straight") else f"_{args.realism}_{args.scenario}"
+    if args.loop_extra:
+        import hashlib
+
+        base += "_x" + hashlib.sha1(" ".join(args.loop_extra).encode()).hexdigest()[:8]
+    return base
 
 
 def score(out: Path, onnx: Path, test: Path, args) -> dict:
@@ -125,6 +148,7 @@ def score(out: Path, onnx: Path, test: Path, args) -> dict:
             "none",
             "--robot",
             args.robot,
+            *args.loop_extra,
             "--out",
             loop,
         )
@@ -191,10 +215,14 @@ def main() -> None:
     ap.add_argument("--realism", default="paper", help="usseg-eval closed-loop --realism of the loop runs")
     ap.add_argument("--scenario", default="straight", help="usseg-eval closed-loop --scenario (e.g. curved)")
     ap.add_argument("--workers", type=int, default=2)
-    args = ap.parse_args()
+    ap.add_argument("--scene", default=None, help="usseg-data simulate --scene of the training and test sets")
+    argv = sys.argv[1:]
+    loop_extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    args = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    args.loop_extra = loop_extra
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    train, test = prepare_data(out, args.frames, args.workers)
+    train, test = prepare_data(out, args.frames, args.workers, args.scene)
     rows = [score(out, model_for(out, train, float(b), args), test, args) for b in args.budgets.split(",")]
     report(rows, out, world_suffix(args))
 
