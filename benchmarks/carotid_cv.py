@@ -23,8 +23,9 @@ model reports a vessel (``--track none``). ``--train-negatives`` adds the
 recipe's last stage to every fold: ``--negatives-steps`` (150) of dice + BCE at
 lr 3e-4 on the fold's training recordings, their vessel-free views
 (``--holdout`` keeps the held-out ones out) and ``--negatives-extra DIR``
-(e.g. simulated vessel-free frames). ``--sim-free DIR`` scores a simulated
-vessel-free set the same way with every fold's model.
+(e.g. simulated vessel-free frames); the usseg-train options after ``--`` apply
+to the first stage only. ``--sim-free DIR`` scores a simulated vessel-free set
+the same way with every fold's model.
 """
 
 from __future__ import annotations
@@ -36,6 +37,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from usseg.dataset import open_dataset
+from usseg.grouping import recording_of
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "carotid_momot_dev"
 THREE_FOLDS = [
@@ -88,6 +92,9 @@ def main() -> int:
     )
     ap.add_argument("--sim-free", type=Path, default=None, metavar="DIR", help="simulated vessel-free frames to score")
     a = ap.parse_args(argv)
+    if a.negatives_extra and not a.train_negatives:
+        print("error: --negatives-extra needs --train-negatives", file=sys.stderr)
+        return 2
     if a.train_negatives and a.vessel_free is None:
         print("error: --train-negatives needs --vessel-free DIR (usseg-data vessel-free)", file=sys.stderr)
         return 2
@@ -178,8 +185,9 @@ def main() -> int:
         with open(run / "heldout_per_image.csv", newline="") as f:
             for r in csv.DictReader(f):
                 dice.setdefault(r["recording"], []).append(float(r["dice"]))
-        if a.vessel_free is not None:
-            free["real"].append(vessel_free_score(run, a.vessel_free, hold, "vessel_free_heldout"))
+        have = sorted(set(recording_of(open_dataset(a.vessel_free)).values()) & set(hold)) if a.vessel_free else []
+        if have:  # a held-out recording may have no room for a vessel-free view
+            free["real"].append(vessel_free_score(run, a.vessel_free, have, "vessel_free_heldout"))
         if a.sim_free is not None:
             free["sim"].append(vessel_free_score(run, a.sim_free, None, "vessel_free_sim"))
     per = {r: float(np.mean(v)) for r, v in sorted(dice.items())}

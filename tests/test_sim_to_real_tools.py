@@ -191,6 +191,7 @@ def test_presence_calibration_refuses_bad_holdout(specks, holdout, says):
     [
         (["--train-negatives"], "--train-negatives needs --vessel-free DIR"),
         (["--sim-free", "nowhere"], "nowhere: no images/ folder"),
+        (["--negatives-extra", "x"], "--negatives-extra needs --train-negatives"),
     ],
 )
 def test_carotid_cv_refuses_negatives_without_a_folder(folders, args, says, tmp_path):
