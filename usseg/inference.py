@@ -108,7 +108,7 @@ class PresenceRule:
         peak = np.asarray(ndimage.maximum(probability, labels, index=np.arange(1, n)))
         area = stats[1:, cv2.CC_STAT_AREA] / float(binary.size)
         ok = np.concatenate([[False], (area >= self.min_area_fraction) & (peak >= self.min_peak_probability)])
-        return ok[labels].astype(np.uint8)
+        return ok[np.asarray(labels, dtype=np.intp)].astype(np.uint8)
 
 
 def select_blob(
