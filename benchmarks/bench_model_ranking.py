@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import subprocess
 import sys
@@ -112,8 +113,6 @@ def world_suffix(args: argparse.Namespace) -> str:
     """'' for the default loop world (realism paper, straight vessel), else _REALISM_SCENARIO."""
     base = "" if (args.realism, args.scenario) == ("paper", "straight") else f"_{args.realism}_{args.scenario}"
     if args.loop_extra:
-        import hashlib
-
         base += "_x" + hashlib.sha1(" ".join(args.loop_extra).encode()).hexdigest()[:8]
     return base
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -185,9 +186,9 @@ def main() -> int:
         with open(run / "heldout_per_image.csv", newline="") as f:
             for r in csv.DictReader(f):
                 dice.setdefault(r["recording"], []).append(float(r["dice"]))
-        have = sorted(set(recording_of(open_dataset(a.vessel_free)).values()) & set(hold)) if a.vessel_free else []
-        if have:  # a held-out recording may have no room for a vessel-free view
-            free["real"].append(vessel_free_score(run, a.vessel_free, have, "vessel_free_heldout"))
+        real = vessel_free_score(run, a.vessel_free, hold, "vessel_free_heldout") if a.vessel_free else None
+        if real is not None:
+            free["real"].append(real)
         if a.sim_free is not None:
             free["sim"].append(vessel_free_score(run, a.sim_free, None, "vessel_free_sim"))
     per = {r: float(np.mean(v)) for r, v in sorted(dice.items())}
@@ -267,25 +268,30 @@ def negatives_stage(a: argparse.Namespace, run: Path, hold: list[str], log_path:
     return stage / "last.pt"
 
 
-def vessel_free_score(run: Path, frames: Path, hold: list[str] | None, name: str) -> dict:
-    """How many of ``frames`` (the held-out recordings' ones, or all) the fold's model reports a vessel in."""
-    groups = [] if hold is None else ["--groups", ",".join(hold)]
+def vessel_free_score(run: Path, frames: Path, hold: list[str] | None, name: str) -> dict | None:
+    """How many of ``frames`` the fold's model reports a vessel in: those of the ``hold`` recordings (None when
+    they have none: a recording may have no room for a vessel-free view), or all of them."""
+    groups = []
+    if hold is not None:
+        have = sorted(set(recording_of(open_dataset(frames)).values()) & set(hold))
+        if not have:
+            return None
+        groups = ["--groups", ",".join(have)]
     exe = Path(sys.executable).parent
     subprocess.run(
         [str(exe / "usseg-eval"), "segment", "--model", str(run / "model.onnx"), "--data", str(frames), *groups,
          "--json", str(run / f"{name}.json"), "--no-progress", "--track", "none"],
         check=True, stdout=subprocess.DEVNULL,
     )  # fmt: skip
-    import json
-
     s = json.loads((run / f"{name}.json").read_text())
-    return {"rate": s["false_positive_rate"], "frames": int(s["n_vessel_free"])}
+    n = int(s["n_vessel_free"])
+    return {"rate": s["false_positive_rate"], "frames": n, "with_vessel": int(round(s["false_positive_rate"] * n))}
 
 
 def pooled_false_positives(scores: list[dict]) -> dict:
     """Vessel-free frames with a vessel over every fold (held-out views are each fold's own)."""
     frames = sum(s["frames"] for s in scores)
-    hits = int(round(sum(s["rate"] * s["frames"] for s in scores)))
+    hits = sum(s["with_vessel"] for s in scores)
     return {"with_vessel": hits, "frames": frames, "rate": hits / frames if frames else float("nan"),
             "per_fold": [s["rate"] for s in scores]}  # fmt: skip
 

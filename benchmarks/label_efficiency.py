@@ -44,7 +44,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from carotid_cv import DEFAULT_DATA, train_command  # benchmarks/ is the script's folder
+from carotid_cv import DEFAULT_DATA, train_command, vessel_free_score  # benchmarks/ is the script's folder
 
 from usseg.atomic import atomic_write_json, atomic_write_text
 from usseg.cli_util import run_cli
@@ -213,16 +213,8 @@ def score(run: Path, data: Path, verify: Path, held: list[str]) -> dict:
 
 def false_positive_rate(run: Path, vessel_free: Path, held: list[str]) -> float | None:
     """Share of the held-out recordings' vessel-free views in which the model reports a vessel."""
-    have = sorted(set(recording_of(open_dataset(vessel_free)).values()) & set(held))
-    if not have:
-        return None
-    exe = Path(sys.executable).parent
-    subprocess.run(
-        [str(exe / "usseg-eval"), "segment", "--model", str(run / "model.onnx"), "--data", str(vessel_free),
-         "--groups", ",".join(have), "--json", str(run / "vessel_free.json"), "--no-progress", "--track", "none"],
-        check=True, stdout=subprocess.DEVNULL,
-    )  # fmt: skip
-    return json.loads((run / "vessel_free.json").read_text())["false_positive_rate"]
+    score = vessel_free_score(run, vessel_free, held, "vessel_free")
+    return None if score is None else score["rate"]
 
 
 def negatives_per_recording(vessel_free: Path) -> dict[str, int]:

@@ -48,20 +48,20 @@ if n_train < batch:
     sys.exit(2)
 PY
 mkdir -p "$OUT"
+NECK=(--scene neck --appearance scanner --workers 2 --radius-mm 2.5:5.5 --gain-db=-20:4 --dynamic-range-db 55:95
+  --tilt-deg 0:25 --quiet)
 # 1. transverse neck views (skin, fat, striated muscle, a jugular vein beside the carotid) in a random
 #    scanner look per frame, 10 % of the frames beside the artery
 if [ ! -f "$OUT/sim/dataset.json" ]; then
-  "$BIN/usseg-data" simulate --out "$OUT/sim" --scene neck --appearance scanner --n "$PRE_FRAMES" --frames-per-sweep 8 \
-    --seed 11 --workers 2 --radius-mm 2.5:5.5 --gain-db=-20:4 --dynamic-range-db 55:95 --tilt-deg 0:25 \
-    --no-vessel-rate 0.1 --quiet
+  "$BIN/usseg-data" simulate --out "$OUT/sim" "${NECK[@]}" --n "$PRE_FRAMES" --frames-per-sweep 8 --seed 11 \
+    --no-vessel-rate 0.1
 fi
 # 1b. negatives: vessel-free views cut from the labelled frames, and simulated neck views 20-26 mm beside the
 #     artery (a jugular vein may be in view)
 if [ "$NEG_STEPS" -gt 0 ]; then
   [ -f "$OUT/vessel_free/dataset.json" ] || "$BIN/usseg-data" vessel-free --data "$DATA" --out "$OUT/vessel_free"
-  [ -f "$OUT/sim_free/dataset.json" ] || "$BIN/usseg-data" simulate --out "$OUT/sim_free" --scene neck --appearance scanner \
-    --n 60 --frames-per-sweep 4 --seed 902 --workers 2 --radius-mm 2.5:5.5 --gain-db=-20:4 --dynamic-range-db 55:95 \
-    --tilt-deg 0:25 --no-vessel-rate 1 --quiet
+  [ -f "$OUT/sim_free/dataset.json" ] || "$BIN/usseg-data" simulate --out "$OUT/sim_free" "${NECK[@]}" --n 60 \
+    --frames-per-sweep 4 --seed 902 --no-vessel-rate 1
 fi
 # 2. pre-train the real-time U-Net on them
 [ -f "$OUT/pretrain/last.pt" ] || "$BIN/usseg-train" --data "$OUT/sim" --out "$OUT/pretrain" --max-steps "$PRE_STEPS" --val-every 100 --seed "$SEED"
