@@ -2,7 +2,8 @@
 
     python benchmarks/label_efficiency.py --pretrain CKPT [--data DIR] [--out outputs/label_efficiency]
         [--recordings 1,2,3,5] [--frames 5,10,30] [--draws 3] [--steps 600] [--affine 0.8,0.2,0.7:1.3]
-        [--inits pretrained,scratch] [--vessel-free DIR [--train-negatives]] [--only ID,...] [--torch-threads N]
+        [--inits pretrained,scratch] [--vessel-free DIR [--train-negatives [--negatives-steps 150]
+        [--negatives-extra DIR]]] [--only ID,...] [--torch-threads N]
         [-- extra usseg-train options]
 
 Two experiments on a folder of labelled recordings (``sequence`` / ``recording``
@@ -27,9 +28,12 @@ one resumes. Writes ``OUT/summary.json``, ``OUT/table.md`` and
 ``OUT/label_efficiency.png``; per run ``OUT/runs/ID/`` (checkpoints, ``heldout.json``).
 
 ``--vessel-free DIR`` (``usseg-data vessel-free``) also scores the held-out
-recordings' vessel-free views (share with a vessel reported); with
-``--train-negatives`` the training recordings' views join the fine-tuning data
-(empty masks: "no vessel here").
+recordings' vessel-free views (share with a vessel reported). ``--train-negatives``
+adds the recipe's last stage (``scripts/train_carotid.sh``, ``NEG_STEPS``) to
+every run: from its fine-tuned model, ``--negatives-steps`` of dice + BCE at lr
+3e-4 on the same labelled frames plus the training recordings' vessel-free views
+(empty masks: "no vessel here") and any ``--negatives-extra`` folder (the recipe
+adds 60 simulated views beside the artery); that stage's model is the one scored.
 """
 
 from __future__ import annotations
@@ -182,11 +186,15 @@ def steps_done(run: Path) -> int:
     return max(steps, default=0)
 
 
-def fine_tune(run: Path, train_data: list[Path], val: Path, init: str | None, a, extra: list[str]) -> None:
+def fine_tune(
+    run: Path, train_data: list[Path], val: Path, init: str | None, a, extra: list[str], steps: int | None = None
+) -> None:
+    """``steps`` (default ``a.steps``) of usseg-train on ``train_data``, resumed when killed."""
+    steps = a.steps if steps is None else steps
     args = [
         *[x for d in train_data for x in ("--data", str(d))], "--data", str(val), "--out", str(run), "--split", "dataset",
-        "--max-steps", str(a.steps), "--val-every", "100", "--seed", "0", "--no-progress", "--affine", a.affine,
-        *(["--init", init] if init else []), *extra,
+        "--max-steps", str(steps), "--val-every", str(min(100, steps)), "--seed", "0", "--no-progress",
+        "--affine", a.affine, *(["--init", init] if init else []), *extra,
     ]  # fmt: skip
     resume = ["--resume"] if (run / "last.pt").exists() else []
     with open(run.parent / f"{run.name}_train.log", "a") as log:
@@ -215,6 +223,20 @@ def false_positive_rate(run: Path, vessel_free: Path, held: list[str]) -> float 
     """Share of the held-out recordings' vessel-free views in which the model reports a vessel."""
     score = vessel_free_score(run, vessel_free, held, "vessel_free")
     return None if score is None else score["rate"]
+
+
+def negatives_stage(
+    run: Path, labelled: Path, negatives: list[Path], val: Path, a, extra: list[str], batch: int
+) -> Path:
+    """The recipe's last stage from ``run``'s fine-tuned model: dice + BCE at lr 3e-4 on the labelled frames plus
+    the vessel-free views. Returns the stage's run folder."""
+    stage = run.parent / f"{run.name}_negatives"
+    if steps_done(stage) < a.negatives_steps:
+        fine_tune(
+            stage, [labelled, *negatives], val, str(run / "last.pt"), a,
+            [*extra, "--batch-size", str(batch), "--loss", "dice_bce", "--lr", "3e-4"], steps=a.negatives_steps,
+        )  # fmt: skip
+    return stage
 
 
 def negatives_per_recording(vessel_free: Path) -> dict[str, int]:
@@ -357,8 +379,14 @@ def main(argv: list[str]) -> int:
         help="vessel-free views by recording (usseg-data vessel-free): the held-out ones are scored",
     )  # fmt: skip
     ap.add_argument(
-        "--train-negatives", action="store_true", help="also fine-tune on the training recordings' vessel-free views"
-    )
+        "--train-negatives", action="store_true",
+        help="then the recipe's last stage: dice + BCE with the training recordings' vessel-free views",
+    )  # fmt: skip
+    ap.add_argument("--negatives-steps", type=int, default=150, help="steps of that stage (default: the recipe's 150)")
+    ap.add_argument(
+        "--negatives-extra", type=Path, action="append", default=[], metavar="DIR",
+        help="more vessel-free views for that stage (repeatable; the recipe adds simulated ones)",
+    )  # fmt: skip
     ap.add_argument("--only", default="", metavar="ID[,ID]", help="run only these planned choices (e.g. rec1_0022)")
     a = ap.parse_args(argv)
     if not a.pretrain.is_file():
@@ -370,6 +398,13 @@ def main(argv: list[str]) -> int:
         raise UsageError(f"--inits {a.inits!r}: expected pretrained, scratch or both")
     if a.train_negatives and a.vessel_free is None:
         raise UsageError("--train-negatives needs --vessel-free DIR (usseg-data vessel-free)")
+    if (a.negatives_extra or a.negatives_steps != 150) and not a.train_negatives:
+        raise UsageError("--negatives-extra and --negatives-steps need --train-negatives")
+    if a.negatives_steps < 1:
+        raise UsageError(f"--negatives-steps {a.negatives_steps}: must be at least 1")
+    for d in a.negatives_extra:
+        if not (d / "images").is_dir():
+            raise UsageError(f"--negatives-extra {d}: no images/ folder; give a dataset folder of vessel-free views")
     recs = recordings_of(a.data)
     runs = plan_runs(
         recs,
@@ -379,6 +414,8 @@ def main(argv: list[str]) -> int:
     )
     batch = batch_size_of(extra)
     negatives = negatives_per_recording(a.vessel_free) if a.train_negatives else {}
+    n_extra = sum(len(open_dataset(d).names) for d in a.negatives_extra)
+    stage_steps = a.negatives_steps if a.train_negatives else None
     only = {x for x in a.only.split(",") if x}
     unknown = only - {r[0] for r in runs}
     if unknown:
@@ -404,7 +441,8 @@ def main(argv: list[str]) -> int:
     if results_path.is_file():
         for line in results_path.read_text().splitlines():
             r = json.loads(line)
-            done[(r["init"], r["id"])] = r
+            if r.get("negatives_steps") == stage_steps:  # a run of the other kind does not count as done
+                done[(r["init"], r["id"])] = r
     jobs = [(init, run) for run in runs for init in inits if not only or run[0] in only]
     print(
         f"{len(jobs)} runs ({len(jobs) // len(inits)} label choices x {len(inits)} inits), {a.steps} steps each; {len(done)} done"
@@ -417,22 +455,25 @@ def main(argv: list[str]) -> int:
         run.parent.mkdir(parents=True, exist_ok=True)
         sub = labelled_subset(a.data, a.out / "subsets" / rid, frames)
         n_lab = sum(len(v) for v in frames.values())
-        b = run_batch(frames, negatives, batch)
+        b = run_batch(frames, {}, batch)
         print(
             f"[{k}/{len(jobs)}] {init} {rid}: {n_lab} labelled frames (batch {b}), held out {len(held)} recordings ...",
             flush=True,
         )
-        train = [sub]
-        if a.train_negatives:
-            train.append(negatives_subset(a.vessel_free, a.out / "subsets" / f"{rid}_negatives", sorted(frames)))
         if steps_done(run) < a.steps:
             fine_tune(
-                run, train, val, str(a.pretrain) if init == "pretrained" else None, a, [*extra, "--batch-size", str(b)]
+                run, [sub], val, str(a.pretrain) if init == "pretrained" else None, a, [*extra, "--batch-size", str(b)]
             )
-        dice = score(run, a.data, sub, held)
-        fp = false_positive_rate(run, a.vessel_free, held) if a.vessel_free else None
+        scored = run
+        if a.train_negatives:
+            negs = negatives_subset(a.vessel_free, a.out / "subsets" / f"{rid}_negatives", sorted(frames))
+            b_neg = min(batch, run_batch(frames, negatives, batch) + n_extra)
+            scored = negatives_stage(run, sub, [negs, *a.negatives_extra], val, a, extra, b_neg)
+        dice = score(scored, a.data, sub, held)
+        fp = false_positive_rate(scored, a.vessel_free, held) if a.vessel_free else None
         r = {"init": init, "id": rid, "experiment": exp, "count": count, "n_labelled_frames": n_lab,
              "batch": b, "train": sorted(frames), "dice": dice, "false_positive_rate": fp,
+             "negatives_steps": stage_steps,
              "minutes": (time.perf_counter() - t0) / 60}  # fmt: skip
         with open(results_path, "a") as f:
             f.write(json.dumps(r) + "\n")
@@ -440,10 +481,12 @@ def main(argv: list[str]) -> int:
         fp_text = "" if fp is None else f", vessel-free views with a vessel {fp:.1%}"
         print(
             f"    held-out mean {np.mean(list(dice.values())):.3f}, worst {min(dice.values()):.3f}{fp_text} "
-            f"({r['minutes']:.1f} min, loaded machine)"
+            f"({r['minutes']:.1f} min)"
         )
     rows = aggregate(list(done.values()))
     summary = {"data": str(a.data), "pretrain": str(a.pretrain), "steps": a.steps, "affine": a.affine,
+               "negatives": {"steps": stage_steps, "vessel_free": str(a.vessel_free),
+                             "extra": [str(d) for d in a.negatives_extra]} if a.train_negatives else None,
                "train_args": extra, "draws": a.draws, "goals": GOALS, "rows": rows}  # fmt: skip
     atomic_write_json(a.out / "summary.json", summary)
     atomic_write_text(a.out / "table.md", table_md(rows))
@@ -452,8 +495,8 @@ def main(argv: list[str]) -> int:
     return 0
 
 
-def main_one_line(argv: list[str]) -> int:
-    """``main`` with a failed sub-command as one line (usseg errors: ``run_cli``)."""
+def main_one_line(argv: list[str], main=main) -> int:
+    """``main`` (or another benchmark's) with a failed sub-command as one line (usseg errors: ``run_cli``)."""
     try:
         return main(argv)
     except subprocess.CalledProcessError as e:

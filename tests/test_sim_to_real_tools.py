@@ -48,6 +48,7 @@ def folders(tmp_path_factory) -> dict[str, Path]:
         ("four", ["--recordings", "1", "--frames", "50"], "ask for at most 5"),  # more frames than a recording
         ("one", ["--recordings", "1", "--frames", ""], "at least two"),  # one recording, a split by recording
         ("four", ["--recordings", "2", "--frames", "", "--", "--batch-size", "x"], "--batch-size 'x'"),
+        ("four", ["--recordings", "1", "--frames", "", "--negatives-steps", "50"], "need --train-negatives"),
     ],
 )
 def test_label_efficiency_refuses_in_one_line(folders, data, args, says):
@@ -198,3 +199,41 @@ def test_carotid_cv_refuses_negatives_without_a_folder(folders, args, says, tmp_
     rc, err = run_script("benchmarks/carotid_cv.py", "--name", "x", "--data", folders["four"], "--out", tmp_path, *args)
     assert rc == 2 and len(err) == 1 and says in err[0]
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    ("data", "args", "says"),
+    [
+        ("four", ["--seeds", "0,0"], "each >= 0 and once"),
+        ("four", ["--seeds", "a"], "expected whole numbers"),
+        ("one", [], "at least two"),  # scored by recording: one recording is refused before simulating
+        ("four", ["--frames", "4"], "at least 8"),
+    ],
+)
+def test_zero_shot_refuses_in_one_line_before_simulating(folders, data, args, says):
+    out = folders["out"] / f"zs_{data}_{len(args)}"
+    rc, err = run_script("benchmarks/zero_shot.py", "--data", folders[data], "--out", out, *args)
+    assert rc == 2 and len(err) == 1 and err[0].startswith("error: ") and says in err[0], err
+    assert not out.exists()
+
+
+def test_zero_shot_simulates_what_the_recipe_pretrains_on():
+    """The benchmark's NECK options are the recipe's (read by bash from scripts/train_carotid.sh)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import zero_shot as zs
+
+    script = 'eval "$(sed -n "/^NECK=(/,/)$/p" scripts/train_carotid.sh)"; printf "%s\\n" "${NECK[@]}"'
+    neck = subprocess.run(["bash", "-c", script], capture_output=True, text=True, cwd=ROOT, check=True).stdout
+    assert neck.splitlines() == zs.NECK
+
+
+def test_zero_shot_goal_needs_the_mean_and_the_worst_recording():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import zero_shot as zs
+
+    good = zs.seed_row(0, {"a": 0.9, "b": 0.8}, None, 1.0)
+    bad_worst = zs.seed_row(1, {"a": 0.99, "b": 0.74}, {"with_vessel": 3, "frames": 10, "rate": 0.3}, 1.0)
+    assert good["meets_goal"] and not bad_worst["meets_goal"]
+    assert bad_worst["mean_of_recordings"] == pytest.approx(0.865)
+    table = zs.table_md([good, bad_worst])
+    assert "| 1 | 0.990 / 0.740 | 0.865 | 0.740 | 3/10 |" in table and "met by 1 of 2 seeds" in table

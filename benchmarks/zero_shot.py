@@ -1,0 +1,211 @@
+"""Zero-shot: the simulation-only pre-training, scored on real recordings, over several training seeds.
+
+    python benchmarks/zero_shot.py [--data DIR] [--out outputs/zero_shot] [--seeds 0,1,2] [--frames 1600]
+        [--steps 800] [--sim-seed 11] [--vessel-free DIR] [--torch-threads N] [-- extra usseg-data simulate options]
+
+The first two stages of ``scripts/train_carotid.sh``: its simulated neck views (``NECK``, the same options;
+``--frames`` of them, 8 per sweep, ``--sim-seed``, 10 % beside the artery), then ``usseg-train`` for
+``--steps`` steps with each training seed. Each seed's best.pt (the checkpoint the recipe fine-tunes from) is
+exported and scored with ``usseg-eval segment`` on every recording of ``--data`` (blob tracking within a
+recording), and on ``--vessel-free`` views (``usseg-data vessel-free``; ``--track none``) when given: how
+many of them the model reports a vessel in. The spread between seeds is part of the result: the goal (issue
+12) is a mean of recordings >= 0.85 and a worst recording >= 0.75 with every seed.
+
+Runs one training at a time (two side by side on a 2-core machine are each ~5.5x slower) and resumes: a seed
+already scored is kept, a killed training continues. Writes ``OUT/summary.json``, ``OUT/table.md`` and
+``OUT/zero_shot.png`` (Dice per recording and seed); per seed ``OUT/pre_sK/`` (checkpoints, ``real.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from carotid_cv import DEFAULT_DATA, train_command, vessel_free_score  # benchmarks/ is the script's folder
+from label_efficiency import main_one_line, recordings_of, short, steps_done
+
+from usseg.atomic import atomic_write_json, atomic_write_text
+from usseg.cli_util import run_cli
+from usseg.errors import UsageError
+
+# scripts/train_carotid.sh's NECK array (tests/test_zero_shot.py checks that the two agree)
+NECK = ["--scene", "neck", "--appearance", "scanner", "--workers", "2", "--radius-mm", "2.5:5.5", "--gain-db=-20:4",
+        "--dynamic-range-db", "55:95", "--tilt-deg", "0:25", "--quiet"]  # fmt: skip
+GOALS = {"mean": 0.85, "worst": 0.75}
+
+
+def parse_seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise UsageError(f"--seeds {text!r}: expected whole numbers separated by commas, e.g. 0,1,2") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise UsageError(f"--seeds {text!r}: give at least one seed, each >= 0 and once")
+    return seeds
+
+
+def simulate(out: Path, frames: int, seed: int, extra: list[str]) -> Path:
+    """The recipe's simulated pre-training views (skipped when ``out`` is complete; ``simulate`` resumes)."""
+    if not (out / "dataset.json").is_file():
+        exe = Path(sys.executable).parent
+        subprocess.run(
+            [str(exe / "usseg-data"), "simulate", "--out", str(out), *NECK, "--n", str(frames),
+             "--frames-per-sweep", "8", "--seed", str(seed), "--no-vessel-rate", "0.1", *extra],
+            check=True,
+        )  # fmt: skip
+    return out
+
+
+def pretrain(run: Path, sim: Path, steps: int, seed: int, threads: int) -> None:
+    if steps_done(run) >= steps:
+        return
+    resume = ["--resume"] if (run / "last.pt").exists() else []
+    with open(run.parent / f"{run.name}_train.log", "a") as log:
+        subprocess.run(
+            [*train_command(threads), "--data", str(sim), "--out", str(run), "--max-steps", str(steps),
+             "--val-every", "100", "--seed", str(seed), "--no-progress", *resume],
+            check=True, stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+
+
+def score_real(run: Path, data: Path) -> dict[str, float]:
+    """Dice per recording of the exported best.pt (verified against PyTorch on real frames, as the recipe does)."""
+    exe = Path(sys.executable).parent
+    subprocess.run(
+        [str(exe / "usseg-export"), "onnx", "--checkpoint", str(run / "best.pt"), "--out", str(run / "model.onnx"),
+         "--verify-data", str(data)],
+        check=True, stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    subprocess.run(
+        [str(exe / "usseg-eval"), "segment", "--model", str(run / "model.onnx"), "--data", str(data),
+         "--json", str(run / "real.json"), "--no-progress"],
+        check=True, stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    s = json.loads((run / "real.json").read_text())
+    return {r: float(v["dice_mean"]) for r, v in sorted(s["per_recording"].items())}
+
+
+def seed_row(seed: int, dice: dict[str, float], free: dict | None, minutes: float) -> dict:
+    vals = list(dice.values())
+    return {"seed": seed, "dice_per_recording": dice, "mean_of_recordings": float(np.mean(vals)),
+            "worst": float(min(vals)), "vessel_free": free, "minutes": minutes,
+            "meets_goal": bool(np.mean(vals) >= GOALS["mean"] and min(vals) >= GOALS["worst"])}  # fmt: skip
+
+
+def table_md(rows: list[dict]) -> str:
+    recs = list(rows[0]["dice_per_recording"])
+    head = (
+        "| seed | "
+        + " / ".join(short(r) for r in recs)
+        + " | mean of recordings | worst | vessel-free views with a vessel |"
+    )
+    lines = [head, "|---|---|---|---|---|"]
+    for r in rows:
+        free = r["vessel_free"]
+        lines.append(
+            f"| {r['seed']} | " + " / ".join(f"{r['dice_per_recording'][k]:.3f}" for k in recs)
+            + f" | {r['mean_of_recordings']:.3f} | {r['worst']:.3f} | "
+            + (f"{free['with_vessel']}/{free['frames']}" if free else "") + " |"
+        )  # fmt: skip
+    means = [r["mean_of_recordings"] for r in rows]
+    sd = f" (SD {np.std(means, ddof=1):.3f})" if len(means) > 1 else ""
+    met = sum(r["meets_goal"] for r in rows)
+    lines.append(
+        f"\nMean over seeds {np.mean(means):.3f}{sd}; goal (mean >= {GOALS['mean']}, worst >= {GOALS['worst']}) met "
+        f"by {met} of {len(rows)} seeds.\n"
+    )
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    recs = list(rows[0]["dice_per_recording"])
+    fig, ax = plt.subplots(figsize=(6.8, 3.2))
+    w = 0.8 / len(rows)
+    for i, r in enumerate(rows):
+        x = np.arange(len(recs)) + (i - (len(rows) - 1) / 2) * w
+        ax.bar(
+            x, [r["dice_per_recording"][k] for k in recs], w, label=f"seed {r['seed']} ({r['mean_of_recordings']:.3f})"
+        )
+    ax.set_xticks(range(len(recs)), [short(k) for k in recs], fontsize=8)
+    ax.axhline(GOALS["mean"], color="k", ls="--", lw=0.8, label=f"goal: mean {GOALS['mean']}")
+    ax.axhline(GOALS["worst"], color="grey", ls=":", lw=0.8, label=f"goal: worst {GOALS['worst']}")
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("Dice (simulation only)")
+    ax.set_title("zero-shot: the recipe's pre-training on real recordings", fontsize=9)
+    ax.legend(fontsize=7, loc="lower right", ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str]) -> int:
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    argv = argv[: argv.index("--")] if "--" in argv else argv
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="labelled real recordings to score on")
+    ap.add_argument("--out", type=Path, default=Path("outputs/zero_shot"))
+    ap.add_argument("--seeds", default="0,1,2", help="training seeds (default 0,1,2)")
+    ap.add_argument("--frames", type=int, default=1600, help="simulated frames (default: the recipe's 1600)")
+    ap.add_argument("--steps", type=int, default=800, help="pre-training steps (default: the recipe's 800)")
+    ap.add_argument("--sim-seed", type=int, default=11, help="seed of the simulated views (default: the recipe's 11)")
+    ap.add_argument("--vessel-free", type=Path, default=None, metavar="DIR", help="real vessel-free views to score")
+    ap.add_argument("--torch-threads", type=int, default=0, help="threads per training run (0: the trainer's default)")
+    a = ap.parse_args(argv)
+    seeds = parse_seeds(a.seeds)
+    if a.frames < 8 or a.steps < 1:
+        raise UsageError("--frames must be at least 8 (one sweep) and --steps at least 1")
+    if not (a.data / "images").is_dir():
+        raise UsageError(f"--data {a.data}: no images/ folder (is ../shared present?); give a labelled folder")
+    recordings_of(a.data)  # one clear line for a folder without recordings, before any simulation
+    if a.vessel_free is not None and not (a.vessel_free / "images").is_dir():
+        raise UsageError(f"--vessel-free {a.vessel_free}: no images/ folder; make one with usseg-data vessel-free")
+    plan = {"frames": a.frames, "steps": a.steps, "sim_seed": a.sim_seed, "neck": NECK, "simulate_args": extra,
+            "data": str(a.data)}  # fmt: skip
+    a.out.mkdir(parents=True, exist_ok=True)
+    plan_path = a.out / "plan.json"
+    if plan_path.is_file() and json.loads(plan_path.read_text()) != plan:
+        raise UsageError(
+            f"{a.out}: holds a zero-shot run with other settings ({plan_path}); use another --out or the same options"
+        )
+    atomic_write_json(plan_path, plan)
+    sim = simulate(a.out / "sim", a.frames, a.sim_seed, extra)
+    rows = []
+    for k, seed in enumerate(seeds, 1):
+        run = a.out / f"pre_s{seed}"
+        row_path = run / "zero_shot.json"
+        if row_path.is_file():
+            rows.append(json.loads(row_path.read_text()))
+            continue
+        print(f"[{k}/{len(seeds)}] seed {seed}: {a.steps} steps of pre-training ...", flush=True)
+        t0 = time.perf_counter()
+        pretrain(run, sim, a.steps, seed, a.torch_threads)
+        dice = score_real(run, a.data)
+        free = vessel_free_score(run, a.vessel_free, None, "vessel_free") if a.vessel_free else None
+        row = seed_row(seed, dice, free, (time.perf_counter() - t0) / 60)
+        atomic_write_json(row_path, row)
+        rows.append(row)
+        print(
+            "    " + " ".join(f"{short(r)} {v:.3f}" for r, v in dice.items())
+            + f" | mean {row['mean_of_recordings']:.3f}, worst {row['worst']:.3f} ({row['minutes']:.1f} min)",
+            flush=True,
+        )  # fmt: skip
+    summary = {**plan, "goals": GOALS, "seeds": rows}
+    atomic_write_json(a.out / "summary.json", summary)
+    atomic_write_text(a.out / "table.md", table_md(rows))
+    plot(rows, a.out / "zero_shot.png")
+    print(table_md(rows) + f"-> {a.out / 'summary.json'}, {a.out / 'table.md'}, {a.out / 'zero_shot.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_cli(lambda argv: main_one_line(argv, main), sys.argv[1:]))
