@@ -230,7 +230,7 @@ def negatives_stage(
 ) -> Path:
     """The recipe's last stage from ``run``'s fine-tuned model: dice + BCE at lr 3e-4 on the labelled frames plus
     the vessel-free views. Returns the stage's run folder."""
-    stage = run.parent / f"{run.name}_negatives"
+    stage = run.parent / f"{run.name}_negatives{a.negatives_steps}"  # another budget is another stage
     if steps_done(stage) < a.negatives_steps:
         fine_tune(
             stage, [labelled, *negatives], val, str(run / "last.pt"), a,

@@ -33,7 +33,7 @@ from usseg.atomic import atomic_write_json, atomic_write_text
 from usseg.cli_util import run_cli
 from usseg.errors import UsageError
 
-# scripts/train_carotid.sh's NECK array (tests/test_zero_shot.py checks that the two agree)
+# scripts/train_carotid.sh's NECK array (tests/test_sim_to_real_tools.py checks that the two agree)
 NECK = ["--scene", "neck", "--appearance", "scanner", "--workers", "2", "--radius-mm", "2.5:5.5", "--gain-db=-20:4",
         "--dynamic-range-db", "55:95", "--tilt-deg", "0:25", "--quiet"]  # fmt: skip
 GOALS = {"mean": 0.85, "worst": 0.75}
