@@ -129,7 +129,7 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     recs = list(rows[0]["dice_per_recording"])
-    fig, ax = plt.subplots(figsize=(6.8, 3.2))
+    fig, ax = plt.subplots(figsize=(6.8, 3.6))
     w = 0.8 / len(rows)
     for i, r in enumerate(rows):
         x = np.arange(len(recs)) + (i - (len(rows) - 1) / 2) * w
@@ -142,7 +142,7 @@ def plot(rows: list[dict], path: Path) -> None:
     ax.set_ylim(0, 1)
     ax.set_ylabel("Dice (simulation only)")
     ax.set_title("zero-shot: the recipe's pre-training on real recordings", fontsize=9)
-    ax.legend(fontsize=7, loc="lower right", ncol=2)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=5, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
