@@ -203,20 +203,25 @@ def fine_tune(
         )
 
 
-def score(run: Path, data: Path, verify: Path, held: list[str]) -> dict:
+def score(
+    run: Path, data: Path, verify: Path, held: list[str] | None, checkpoint: str = "last.pt", name: str = "heldout"
+) -> dict:
+    """Dice per recording of ``run/checkpoint``, exported (verified on ``verify``'s frames) and scored with tracking
+    on the ``held`` recordings of ``data`` (None: every recording); the summary is ``run/name.json``."""
     exe = Path(sys.executable).parent
     subprocess.run(
-        [str(exe / "usseg-export"), "onnx", "--checkpoint", str(run / "last.pt"), "--out", str(run / "model.onnx"),
+        [str(exe / "usseg-export"), "onnx", "--checkpoint", str(run / checkpoint), "--out", str(run / "model.onnx"),
          "--verify-data", str(verify)],
         check=True, stdout=subprocess.DEVNULL,
     )  # fmt: skip
+    groups = [] if held is None else ["--groups", ",".join(held)]
     subprocess.run(
-        [str(exe / "usseg-eval"), "segment", "--model", str(run / "model.onnx"), "--data", str(data),
-         "--groups", ",".join(held), "--json", str(run / "heldout.json"), "--no-progress"],
+        [str(exe / "usseg-eval"), "segment", "--model", str(run / "model.onnx"), "--data", str(data), *groups,
+         "--json", str(run / f"{name}.json"), "--no-progress"],
         check=True, stdout=subprocess.DEVNULL,
     )  # fmt: skip
-    s = json.loads((run / "heldout.json").read_text())
-    return {r: v["dice_mean"] for r, v in s.get("per_recording", {}).items()}
+    s = json.loads((run / f"{name}.json").read_text())
+    return {r: float(v["dice_mean"]) for r, v in sorted(s.get("per_recording", {}).items())}
 
 
 def false_positive_rate(run: Path, vessel_free: Path, held: list[str]) -> float | None:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 from carotid_cv import DEFAULT_DATA, train_command, vessel_free_score  # benchmarks/ is the script's folder
-from label_efficiency import main_one_line, recordings_of, short, steps_done
+from label_efficiency import main_one_line, recordings_of, score, short, steps_done
 
 from usseg.atomic import atomic_write_json, atomic_write_text
 from usseg.cli_util import run_cli
@@ -71,23 +71,6 @@ def pretrain(run: Path, sim: Path, steps: int, seed: int, threads: int) -> None:
              "--val-every", "100", "--seed", str(seed), "--no-progress", *resume],
             check=True, stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip
-
-
-def score_real(run: Path, data: Path) -> dict[str, float]:
-    """Dice per recording of the exported best.pt (verified against PyTorch on real frames, as the recipe does)."""
-    exe = Path(sys.executable).parent
-    subprocess.run(
-        [str(exe / "usseg-export"), "onnx", "--checkpoint", str(run / "best.pt"), "--out", str(run / "model.onnx"),
-         "--verify-data", str(data)],
-        check=True, stdout=subprocess.DEVNULL,
-    )  # fmt: skip
-    subprocess.run(
-        [str(exe / "usseg-eval"), "segment", "--model", str(run / "model.onnx"), "--data", str(data),
-         "--json", str(run / "real.json"), "--no-progress"],
-        check=True, stdout=subprocess.DEVNULL,
-    )  # fmt: skip
-    s = json.loads((run / "real.json").read_text())
-    return {r: float(v["dice_mean"]) for r, v in sorted(s["per_recording"].items())}
 
 
 def seed_row(seed: int, dice: dict[str, float], free: dict | None, minutes: float) -> dict:
@@ -189,7 +172,7 @@ def main(argv: list[str]) -> int:
         print(f"[{k}/{len(seeds)}] seed {seed}: {a.steps} steps of pre-training ...", flush=True)
         t0 = time.perf_counter()
         pretrain(run, sim, a.steps, seed, a.torch_threads)
-        dice = score_real(run, a.data)
+        dice = score(run, a.data, a.data, None, checkpoint="best.pt", name="real")  # as the recipe exports
         free = vessel_free_score(run, a.vessel_free, None, "vessel_free") if a.vessel_free else None
         row = seed_row(seed, dice, free, (time.perf_counter() - t0) / 60)
         atomic_write_json(row_path, row)
