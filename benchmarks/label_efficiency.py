@@ -204,14 +204,22 @@ def fine_tune(
 
 
 def score(
-    run: Path, data: Path, verify: Path, held: list[str] | None, checkpoint: str = "last.pt", name: str = "heldout"
+    run: Path,
+    data: Path,
+    verify: Path,
+    held: list[str] | None,
+    checkpoint: str = "last.pt",
+    name: str = "heldout",
+    members: list[Path] | None = None,
 ) -> dict:
-    """Dice per recording of ``run/checkpoint``, exported (verified on ``verify``'s frames) and scored with tracking
-    on the ``held`` recordings of ``data`` (None: every recording); the summary is ``run/name.json``."""
+    """Dice per recording of ``run/checkpoint`` (or of the ensemble of ``members``' checkpoints), exported to
+    ``run/model.onnx`` (verified on ``verify``'s frames) and scored with tracking on the ``held`` recordings of
+    ``data`` (None: every recording); the summary is ``run/name.json``."""
     exe = Path(sys.executable).parent
+    sources = [run / checkpoint] if members is None else [m / checkpoint for m in members]
     subprocess.run(
-        [str(exe / "usseg-export"), "onnx", "--checkpoint", str(run / checkpoint), "--out", str(run / "model.onnx"),
-         "--verify-data", str(verify)],
+        [str(exe / "usseg-export"), "onnx", *[a for c in sources for a in ("--checkpoint", str(c))],
+         "--out", str(run / "model.onnx"), "--verify-data", str(verify)],
         check=True, stdout=subprocess.DEVNULL,
     )  # fmt: skip
     groups = [] if held is None else ["--groups", ",".join(held)]

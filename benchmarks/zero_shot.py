@@ -1,7 +1,8 @@
 """Zero-shot: the simulation-only pre-training, scored on real recordings, over several training seeds.
 
-    python benchmarks/zero_shot.py [--data DIR] [--out outputs/zero_shot] [--seeds 0,1,2] [--frames 1600]
-        [--steps 800] [--sim-seed 11] [--vessel-free DIR] [--torch-threads N] [-- extra usseg-data simulate options]
+    python benchmarks/zero_shot.py [--data DIR] [--out outputs/zero_shot] [--seeds 0,1,2] [--ensemble K]
+        [--frames 1600] [--steps 800] [--sim-seed 11] [--vessel-free DIR] [--torch-threads N]
+        [-- extra usseg-data simulate options]
 
 The first two stages of ``scripts/train_carotid.sh``: its simulated neck views (``NECK``, the same options;
 ``--frames`` of them, 8 per sweep, ``--sim-seed``, 10 % beside the artery), then ``usseg-train`` for
@@ -10,6 +11,12 @@ exported and scored with ``usseg-eval segment`` on every recording of ``--data``
 recording), and on ``--vessel-free`` views (``usseg-data vessel-free``; ``--track none``) when given: how
 many of them the model reports a vessel in. The spread between seeds is part of the result: the goal (issue
 12) is a mean of recordings >= 0.85 and a worst recording >= 0.75 with every seed.
+
+``--ensemble K`` also scores consecutive groups of K seeds as one model (``usseg-export onnx`` with K
+checkpoints: the mean of their probabilities), e.g. ``--seeds 0,1,2,3,4,5,6,7,8 --ensemble 3`` gives three
+independent 3-member ensembles beside the nine single trainings. One simulation-only training is a draw: on
+the same scenes, seeds differ by up to 0.17 in mean Dice on the real recordings and a recording can fail in one
+seed and not in the next; the mean of several is what holds.
 
 Runs one training at a time (two side by side on a 2-core machine are each ~5.5x slower) and resumes: a seed
 already scored is kept, a killed training continues. Writes ``OUT/summary.json``, ``OUT/table.md`` and
@@ -73,9 +80,23 @@ def pretrain(run: Path, sim: Path, steps: int, seed: int, threads: int) -> None:
         )  # fmt: skip
 
 
-def seed_row(seed: int, dice: dict[str, float], free: dict | None, minutes: float) -> dict:
+def ensembles_of(seeds: list[int], k: int) -> list[list[int]]:
+    """Consecutive groups of ``k`` seeds (none for k = 1)."""
+    if k < 1 or len(seeds) % k:
+        raise UsageError(
+            f"--ensemble {k}: the {len(seeds)} seeds must split into groups of {k}; give a multiple of {k} seeds "
+            f"(e.g. --seeds {','.join(map(str, range(3 * k)))} for three ensembles)"
+        )
+    return [seeds[i : i + k] for i in range(0, len(seeds), k)] if k > 1 else []
+
+
+def label(row: dict) -> str:
+    return f"seed {row['seed']}" if "seed" in row else "ensemble " + "+".join(map(str, row["seeds"]))
+
+
+def seed_row(seed: int | list[int], dice: dict[str, float], free: dict | None, minutes: float) -> dict:
     vals = list(dice.values())
-    return {"seed": seed, "dice_per_recording": dice, "mean_of_recordings": float(np.mean(vals)),
+    return {("seeds" if isinstance(seed, list) else "seed"): seed, "dice_per_recording": dice, "mean_of_recordings": float(np.mean(vals)),
             "worst": float(min(vals)), "vessel_free": free, "minutes": minutes,
             "meets_goal": bool(np.mean(vals) >= GOALS["mean"] and min(vals) >= GOALS["worst"])}  # fmt: skip
 
@@ -83,7 +104,7 @@ def seed_row(seed: int, dice: dict[str, float], free: dict | None, minutes: floa
 def table_md(rows: list[dict]) -> str:
     recs = list(rows[0]["dice_per_recording"])
     head = (
-        "| seed | "
+        "| model | "
         + " / ".join(short(r) for r in recs)
         + " | mean of recordings | worst | vessel-free views with a vessel |"
     )
@@ -91,18 +112,26 @@ def table_md(rows: list[dict]) -> str:
     for r in rows:
         free = r["vessel_free"]
         lines.append(
-            f"| {r['seed']} | " + " / ".join(f"{r['dice_per_recording'][k]:.3f}" for k in recs)
+            f"| {label(r)} | " + " / ".join(f"{r['dice_per_recording'][k]:.3f}" for k in recs)
             + f" | {r['mean_of_recordings']:.3f} | {r['worst']:.3f} | "
             + (f"{free['with_vessel']}/{free['frames']}" if free else "") + " |"
         )  # fmt: skip
-    means = [r["mean_of_recordings"] for r in rows]
-    sd = f" (SD {np.std(means, ddof=1):.3f})" if len(means) > 1 else ""
-    met = sum(r["meets_goal"] for r in rows)
-    lines.append(
-        f"\nMean over seeds {np.mean(means):.3f}{sd}; goal (mean >= {GOALS['mean']}, worst >= {GOALS['worst']}) met "
-        f"by {met} of {len(rows)} seeds.\n"
-    )
-    return "\n".join(lines) + "\n"
+    lines.append("")
+    for kind, group in kinds(rows):
+        means = [r["mean_of_recordings"] for r in group]
+        sd = f" (SD {np.std(means, ddof=1):.3f})" if len(means) > 1 else ""
+        met = sum(r["meets_goal"] for r in group)
+        lines.append(
+            f"Mean over {kind} {np.mean(means):.3f}{sd}, worst recording {min(r['worst'] for r in group):.3f}; goal "
+            f"(mean >= {GOALS['mean']}, worst >= {GOALS['worst']}) met by {met} of {len(group)} {kind}."
+        )
+    return "\n".join(lines) + "\n\n"
+
+
+def kinds(rows: list[dict]) -> list[tuple[str, list[dict]]]:
+    singles = [r for r in rows if "seed" in r]
+    ensembles = [r for r in rows if "seeds" in r]
+    return [(k, g) for k, g in (("single seeds", singles), ("ensembles", ensembles)) if g]
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -112,20 +141,22 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     recs = list(rows[0]["dice_per_recording"])
-    fig, ax = plt.subplots(figsize=(6.8, 3.6))
-    w = 0.8 / len(rows)
-    for i, r in enumerate(rows):
-        x = np.arange(len(recs)) + (i - (len(rows) - 1) / 2) * w
-        ax.bar(
-            x, [r["dice_per_recording"][k] for k in recs], w, label=f"seed {r['seed']} ({r['mean_of_recordings']:.3f})"
-        )
-    ax.set_xticks(range(len(recs)), [short(k) for k in recs], fontsize=8)
-    ax.axhline(GOALS["mean"], color="k", ls="--", lw=0.8, label=f"goal: mean {GOALS['mean']}")
-    ax.axhline(GOALS["worst"], color="grey", ls=":", lw=0.8, label=f"goal: worst {GOALS['worst']}")
-    ax.set_ylim(0, 1)
-    ax.set_ylabel("Dice (simulation only)")
-    ax.set_title("zero-shot: the recipe's pre-training on real recordings", fontsize=9)
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=5, frameon=False)
+    panels = kinds(rows)
+    fig, axes = plt.subplots(len(panels), 1, figsize=(6.8, 3.2 + 2.6 * (len(panels) - 1)), squeeze=False)
+    for ax, (kind, group) in zip(axes[:, 0], panels):
+        w = 0.8 / len(group)
+        for i, r in enumerate(group):
+            x = np.arange(len(recs)) + (i - (len(group) - 1) / 2) * w
+            ax.bar(
+                x, [r["dice_per_recording"][k] for k in recs], w, label=f"{label(r)} ({r['mean_of_recordings']:.3f})"
+            )
+        ax.set_xticks(range(len(recs)), [short(k) for k in recs], fontsize=8)
+        ax.axhline(GOALS["mean"], color="k", ls="--", lw=0.8, label=f"goal: mean {GOALS['mean']}")
+        ax.axhline(GOALS["worst"], color="grey", ls=":", lw=0.8, label=f"goal: worst {GOALS['worst']}")
+        ax.set_ylim(0, 1)
+        ax.set_ylabel("Dice (simulation only)")
+        ax.set_title(f"zero-shot on the real recordings: {kind}", fontsize=9)
+        ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=4, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -138,6 +169,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="labelled real recordings to score on")
     ap.add_argument("--out", type=Path, default=Path("outputs/zero_shot"))
     ap.add_argument("--seeds", default="0,1,2", help="training seeds (default 0,1,2)")
+    ap.add_argument("--ensemble", type=int, default=1, metavar="K", help="also score groups of K seeds as one model")
     ap.add_argument("--frames", type=int, default=1600, help="simulated frames (default: the recipe's 1600)")
     ap.add_argument("--steps", type=int, default=800, help="pre-training steps (default: the recipe's 800)")
     ap.add_argument("--sim-seed", type=int, default=11, help="seed of the simulated views (default: the recipe's 11)")
@@ -145,6 +177,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--torch-threads", type=int, default=0, help="threads per training run (0: the trainer's default)")
     a = ap.parse_args(argv)
     seeds = parse_seeds(a.seeds)
+    groups = ensembles_of(seeds, a.ensemble)
     if a.frames < 8 or a.steps < 1:
         raise UsageError("--frames must be at least 8 (one sweep) and --steps at least 1")
     if not (a.data / "images").is_dir():
@@ -182,7 +215,23 @@ def main(argv: list[str]) -> int:
             + f" | mean {row['mean_of_recordings']:.3f}, worst {row['worst']:.3f} ({row['minutes']:.1f} min)",
             flush=True,
         )  # fmt: skip
-    summary = {**plan, "goals": GOALS, "seeds": rows}
+    for k, group in enumerate(groups, 1):
+        folder = a.out / ("ens_s" + "_".join(map(str, group)))
+        row_path = folder / "zero_shot.json"
+        if row_path.is_file():
+            rows.append(json.loads(row_path.read_text()))
+            continue
+        folder.mkdir(exist_ok=True)
+        members = [a.out / f"pre_s{seed}" for seed in group]
+        dice = score(folder, a.data, a.data, None, checkpoint="best.pt", name="real", members=members)
+        free = vessel_free_score(folder, a.vessel_free, None, "vessel_free") if a.vessel_free else None
+        row = seed_row(group, dice, free, sum(r["minutes"] for r in rows if r.get("seed") in group))
+        atomic_write_json(row_path, row)
+        rows.append(row)
+        print(f"[ensemble {k}/{len(groups)}] {label(row)}: mean {row['mean_of_recordings']:.3f}, worst "
+              f"{row['worst']:.3f}", flush=True)  # fmt: skip
+    summary = {**plan, "goals": GOALS, "seeds": [r for r in rows if "seed" in r],
+               "ensembles": [r for r in rows if "seeds" in r]}  # fmt: skip
     atomic_write_json(a.out / "summary.json", summary)
     atomic_write_text(a.out / "table.md", table_md(rows))
     plot(rows, a.out / "zero_shot.png")

@@ -1,5 +1,7 @@
 """usseg-export onnx: verified export, dynamic batch, metadata, refusal to write bad models."""
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -228,3 +230,63 @@ def test_unwritable_out_and_full_disk_are_one_line_and_leave_nothing(export_cli,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "m.onnx" in err[0] and "disk full" in err[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["best.pt", "dir.onnx", "file"]
+
+
+def mean_probability_logit(nets, x: torch.Tensor) -> np.ndarray:
+    """The reference: each member alone in float64, then logit of the mean of their sigmoids."""
+    with torch.no_grad():
+        p = np.mean([torch.sigmoid(copy.deepcopy(n).double()(x.double())).numpy() for n in nets], axis=0)
+    return np.log(p) - np.log1p(-p)
+
+
+def test_several_checkpoints_export_as_one_mean_probability_model(export_cli, tmp_path):
+    import onnxruntime as ort
+
+    for k in range(3):
+        (tmp_path / f"s{k}").mkdir()
+    paths = [tiny_checkpoint(tmp_path / f"s{k}" / "best.pt", seed=k) for k in range(3)]
+    args = ["onnx", *[a for p in paths for a in ("--checkpoint", str(p))], "--out", str(tmp_path / "ens.onnx")]
+    assert export_cli(args) == 0
+    nets = []
+    for p in paths:
+        net = UNet(preset_config("tiny"))
+        net.load_state_dict(torch.load(p, weights_only=True)["model"])
+        nets.append(net.eval())
+    x = torch.rand(4, 1, 64, 64)
+    sess = ort.InferenceSession(str(tmp_path / "ens.onnx"), providers=["CPUExecutionProvider"])
+    out = sess.run(None, {"image": x.numpy()})[0]
+    assert out.shape == (4, 1, 64, 64)
+    assert np.abs(out - mean_probability_logit(nets, x)).max() < 1e-4
+    with torch.no_grad():
+        assert np.abs(out - nets[0](x).numpy()).max() > 1e-3  # not just the first member
+    meta = read_metadata(tmp_path / "ens.onnx")
+    assert [m["folder"] for m in meta["ensemble"]["members"]] == ["s0", "s1", "s2"]
+    assert meta["input_hw"] == [64, 64] and meta["data_manifest_hash"] == "abc123"
+    assert SegmentationModel(tmp_path / "ens.onnx").segment(np.zeros((50, 70), np.uint8)).mask.shape == (50, 70)
+
+
+def test_ensemble_of_confident_nets_stays_finite(tmp_path):
+    import onnxruntime as ort
+
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    big = scaled_head_checkpoint(tmp_path / "a" / "best.pt", 100.0)  # logits past +-104: fp32 sigmoid is 0 or 1
+    small = tiny_checkpoint(tmp_path / "b" / "best.pt", seed=1)
+    export_checkpoint([big, small], tmp_path / "m.onnx", log=lambda s: None)
+    sess = ort.InferenceSession(str(tmp_path / "m.onnx"), providers=["CPUExecutionProvider"])
+    out = sess.run(None, {"image": np.random.default_rng(0).random((2, 1, 64, 64), dtype=np.float32)})[0]
+    # one member certain either way and the other not: the mean probability is about 1/2 +- 1/2, its logit finite
+    assert np.isfinite(out).all() and np.abs(out).max() < 60
+
+
+def test_ensemble_members_must_share_their_input(export_cli, tmp_path, capsys):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    a = tiny_checkpoint(tmp_path / "a" / "best.pt")
+    b = tiny_checkpoint(tmp_path / "b" / "best.pt", hw=(32, 32))
+    out = tmp_path / "m.onnx"
+    assert export_cli(["onnx", "--checkpoint", str(a), "--checkpoint", str(b), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "input_hw" in err[0] and str(b) in err[0] and not out.exists()
+    assert export_cli(["onnx", "--checkpoint", str(a), "--checkpoint", str(a), "--out", str(out)]) == 2
+    assert "each once" in capsys.readouterr().err and not out.exists()

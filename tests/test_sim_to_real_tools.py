@@ -208,6 +208,8 @@ def test_carotid_cv_refuses_negatives_without_a_folder(folders, args, says, tmp_
         ("four", ["--seeds", "a"], "expected whole numbers"),
         ("one", [], "at least two"),  # scored by recording: one recording is refused before simulating
         ("four", ["--frames", "4"], "at least 8"),
+        ("four", ["--seeds", "0,1,2,3", "--ensemble", "3"], "must split into groups of 3"),
+        ("four", ["--ensemble", "0"], "must split into groups of 0"),
     ],
 )
 def test_zero_shot_refuses_in_one_line_before_simulating(folders, data, args, says):
@@ -235,5 +237,15 @@ def test_zero_shot_goal_needs_the_mean_and_the_worst_recording():
     bad_worst = zs.seed_row(1, {"a": 0.99, "b": 0.74}, {"with_vessel": 3, "frames": 10, "rate": 0.3}, 1.0)
     assert good["meets_goal"] and not bad_worst["meets_goal"]
     assert bad_worst["mean_of_recordings"] == pytest.approx(0.865)
-    table = zs.table_md([good, bad_worst])
-    assert "| 1 | 0.990 / 0.740 | 0.865 | 0.740 | 3/10 |" in table and "met by 1 of 2 seeds" in table
+    ensemble = zs.seed_row([0, 1], {"a": 0.95, "b": 0.8}, None, 2.0)
+    table = zs.table_md([good, bad_worst, ensemble])
+    assert "| seed 1 | 0.990 / 0.740 | 0.865 | 0.740 | 3/10 |" in table and "met by 1 of 2 single seeds" in table
+    assert "| ensemble 0+1 | 0.950 / 0.800 | 0.875 | 0.800 |  |" in table and "met by 1 of 1 ensembles" in table
+
+
+def test_zero_shot_ensembles_are_consecutive_groups_of_seeds():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import zero_shot as zs
+
+    assert zs.ensembles_of([4, 5, 6, 7, 8, 9], 3) == [[4, 5, 6], [7, 8, 9]]
+    assert zs.ensembles_of([0, 1, 2], 1) == []

@@ -22,6 +22,11 @@
   thresholded masks differ (<= ``mask_tolerance``, 1e-4: what the robot
   consumes). A checkpoint whose weights or PyTorch logits are not finite is
   refused as a broken checkpoint, not blamed on onnxruntime.
+* Several checkpoints (``MeanProbability``) export as one model whose logit is
+  that of the members' mean probability: simulation-only trainings that differ
+  only in their seed disagree on real frames (zero-shot Dice 0.68-0.84 by seed,
+  issue 12) and their mean is steadier than any one of them. The members must
+  share input size, spacing, normalisation and threshold.
 * The usseg metadata (input size, spacing, normalisation, threshold, preset,
   data manifest hash, verification result) goes into ``metadata_props``; the
   file is written to a temporary name and renamed, so a good model is never
@@ -35,6 +40,7 @@ import json
 import os
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,7 +83,33 @@ class ExportGroupNorm(torch.nn.Module):
         return y * self.weight[None, :, None, None] + self.bias[None, :, None, None]
 
 
-def for_export(model: UNet) -> torch.nn.Module:
+def _log_sigmoid(z: torch.Tensor) -> torch.Tensor:
+    """log(sigmoid(z)) that stays finite for any finite z, in ops onnxruntime has at opset 17."""
+    return torch.clamp(z, max=0.0) - torch.log(1.0 + torch.exp(-z.abs()))
+
+
+def _log_sum_exp0(v: torch.Tensor) -> torch.Tensor:
+    top = v.max(0).values
+    return top + torch.log(torch.exp(v - top).sum(0))
+
+
+class MeanProbability(torch.nn.Module):
+    """Several U-Nets as one: logit(mean_i sigmoid(z_i)), computed in log space so that it stays finite."""
+
+    def __init__(self, members: list[UNet]):
+        super().__init__()
+        self.members = torch.nn.ModuleList(members)
+
+    @property
+    def size_divisor(self) -> int:
+        return max(m.size_divisor for m in self.members)  # powers of two: the largest is their lcm
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = torch.stack([m(x) for m in self.members])
+        return _log_sum_exp0(_log_sigmoid(z)) - _log_sum_exp0(_log_sigmoid(-z))
+
+
+def for_export(model: torch.nn.Module) -> torch.nn.Module:
     """A deep copy of ``model`` with every GroupNorm replaced by ExportGroupNorm."""
     import copy
 
@@ -187,7 +219,7 @@ class BatchCheck:
 
 
 def verify(
-    model: UNet,
+    model: torch.nn.Module,
     onnx_bytes: bytes,
     input_hw,
     batches=VERIFY_BATCHES,
@@ -231,7 +263,7 @@ def verify(
     return checks
 
 
-def to_onnx_bytes(model: UNet, input_hw, metadata: dict) -> bytes:
+def to_onnx_bytes(model: torch.nn.Module, input_hw, metadata: dict) -> bytes:
     import onnx
 
     x = torch.rand(2, 1, *input_hw)
@@ -268,24 +300,36 @@ def load_verify_frames(data, input_hw, n: int = 10) -> np.ndarray:
 
 
 def export_checkpoint(
-    checkpoint: str | os.PathLike,
+    checkpoint: str | os.PathLike | Sequence[str | os.PathLike],
     out: str | os.PathLike,
     tolerance: float = TOLERANCE,
     log=print,
     verify_data: str | os.PathLike | None = None,
     mask_tolerance: float = MASK_TOLERANCE,
 ) -> dict:
-    """Export, verify and atomically write; returns the embedded metadata."""
-    checkpoint, out = Path(checkpoint), Path(out)
+    """Export, verify and atomically write; returns the embedded metadata. Several checkpoints are one
+    ``MeanProbability`` model."""
+    paths = [Path(checkpoint)] if isinstance(checkpoint, (str, os.PathLike)) else [Path(c) for c in checkpoint]
+    out = Path(out)
     if out.suffix.lower() != ".onnx":
         raise UsageError(f"--out {out}: the model file name must end in .onnx")
+    if not paths or len(set(paths)) != len(paths):
+        raise UsageError("--checkpoint: give at least one checkpoint, each once")
     check_file_writable(out)
-    ckpt = load_checkpoint(checkpoint)
-    model = model_from_checkpoint(ckpt, str(checkpoint))
+    ckpts = [load_checkpoint(p) for p in paths]
+    members = [model_from_checkpoint(ck, str(p)) for ck, p in zip(ckpts, paths)]
+    ckpt = ckpts[0]
+    if len(paths) == 1:
+        checkpoint, model = paths[0], members[0]
+    else:
+        check_members_agree(ckpts, paths)
+        checkpoint, model = Path(f"the ensemble of {', '.join(map(str, paths))}"), MeanProbability(members)
     input_hw = tuple(int(v) for v in ckpt["input_hw"])
     if input_hw[0] % model.size_divisor or input_hw[1] % model.size_divisor:
         raise ExportError(f"{checkpoint}: input size {input_hw} is not divisible by {model.size_divisor}")
     meta = build_metadata(ckpt)
+    if len(paths) > 1:
+        meta.update(ensemble_metadata(ckpts, paths))
     frames = load_verify_frames(verify_data, input_hw) if verify_data else None
     data = to_onnx_bytes(model, input_hw, meta)
     try:
@@ -312,6 +356,40 @@ def export_checkpoint(
         atomic_write_bytes(out, data)
     log(f"wrote {out} ({len(data) / 1e6:.1f} MB, opset {OPSET}, dynamic batch, preset {meta['preset']})")
     return meta
+
+
+ENSEMBLE_SHARED = ("input_hw", "pixel_spacing_mm", "normalisation", "threshold")
+
+
+def check_members_agree(ckpts: list[dict], paths: list[Path]) -> None:
+    """Members of one model must see the same input and mean the same by a probability."""
+    for key in ENSEMBLE_SHARED:
+        values = [ck.get(key) for ck in ckpts]
+        for value, path in zip(values[1:], paths[1:]):
+            if value != values[0]:
+                raise UsageError(
+                    f"{path}: {key} {value!r} differs from {paths[0]}'s {values[0]!r}; an ensemble's checkpoints "
+                    f"must share {', '.join(ENSEMBLE_SHARED)} (train them with the same data and preset)"
+                )
+
+
+def ensemble_metadata(ckpts: list[dict], paths: list[Path]) -> dict:
+    """What differs between members (the shared fields are the model's own); replaces the single-net fields."""
+    hashes = {ck.get("data_manifest_hash") for ck in ckpts}
+    return {
+        "preset": "ensemble of " + " + ".join(str(ck.get("preset")) for ck in ckpts),
+        "trained_steps": [ck.get("step") for ck in ckpts],
+        "best_val_dice": [ck.get("best_dice") for ck in ckpts],
+        "data_manifest_hash": hashes.pop() if len(hashes) == 1 else None,
+        "ensemble": {
+            "combine": "logit of the members' mean probability",
+            "members": [
+                {"checkpoint": p.name, "folder": p.parent.name, "model_config": ck["model_config"],
+                 "data_manifest_hash": ck.get("data_manifest_hash"), "seed": (ck.get("config") or {}).get("seed")}
+                for ck, p in zip(ckpts, paths)
+            ],
+        },
+    }  # fmt: skip
 
 
 def check_agreement(checks: list[BatchCheck], out: Path, tolerance: float, mask_tolerance: float) -> None:

@@ -1,8 +1,11 @@
 """``usseg-export onnx``: checkpoint -> verified ONNX model with embedded metadata.
 
-    usseg-export onnx --checkpoint RUN/best.pt --out model.onnx [--fp16] [--int8 --calibration DIR]
+    usseg-export onnx --checkpoint RUN/best.pt [--checkpoint RUN2/best.pt ...] --out model.onnx [--fp16]
+        [--int8 --calibration DIR]
 
-The fp32 model is always written (after verification). ``--fp16`` and
+Several ``--checkpoint`` give one model whose probability is the mean of theirs
+(an ensemble: steadier zero-shot than any one simulation-only training, at the
+members' summed latency). The fp32 model is always written (after verification). ``--fp16`` and
 ``--int8`` add ``MODEL.fp16.onnx`` / ``MODEL.int8.onnx`` beside it and report
 their Dice change on the calibration / validation folder and their latency.
 """
@@ -25,7 +28,14 @@ COMMANDS = ["usseg.train.export_cli"]  # one sub-command, onnx (add_parser below
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("onnx", help="export a checkpoint to ONNX (verified against PyTorch)")
-    p.add_argument("--checkpoint", required=True, type=Path, help="usseg-train checkpoint (best.pt / last.pt)")
+    p.add_argument(
+        "--checkpoint",
+        required=True,
+        type=Path,
+        action="append",
+        help="usseg-train checkpoint (best.pt / last.pt); repeat it for one model that averages the members' "
+        "vessel probabilities (e.g. simulation-only trainings with different --seed)",
+    )
     p.add_argument("--out", required=True, type=Path, help="output .onnx path (written only if verification passes)")
     p.add_argument(
         "--tolerance",
