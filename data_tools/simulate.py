@@ -42,6 +42,7 @@ from usseg.phantom import (
     neck_layers,
     neck_vessels,
     random_layers,
+    walls_in_their_tissue,
 )
 from usseg.settings import AcquisitionSettings, SettingsError
 from usseg.simulator import Simulator, grey_mapping
@@ -72,6 +73,7 @@ class SimConfig:
     surface: str = "mixed"  # flat | cylinder | mixed
     scene: str = "phantom"  # phantom (the paper's gel) | anatomy (in-vivo-like layers) | neck | mixed
     appearance: str = "none"  # none (as rendered) | scanner (usseg.appearance: a random scanner look per frame)
+    wall_contrast: str = "gel"  # gel: vessel walls 1-3x the gel's echogenicity | tissue: 0.5-3x their own region's
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -246,6 +248,8 @@ def plan_sweep(cfg: SimConfig, sweep: int) -> tuple[Phantom, AcquisitionSettings
         layers = neck_layers(rng, settings.depth_mm, vessel_top_mm=vessel_top)
     else:
         layers = random_layers(rng, settings.depth_mm) if anatomy else ()
+    if cfg.wall_contrast == "tissue" and layers:  # own stream: the default scenes stay as they were
+        vessels = list(walls_in_their_tissue(np.random.default_rng([cfg.seed, sweep, 29]), tuple(vessels), layers))
     phantom = Phantom(
         vessels=tuple(vessels),
         surface=surface,
@@ -512,6 +516,13 @@ def add_parser(sub) -> None:
         help="scanner: a random scanner look per frame (grey map, speckle filters, screen borders, text; "
         "usseg.appearance); none: as rendered",
     )
+    p.add_argument(
+        "--wall-contrast",
+        choices=["gel", "tissue"],
+        default="gel",
+        help="scenes with tissue layers: vessel walls 1-3x as echogenic as the gel (gel: a bright ring in dark "
+        "muscle) or 0.5-3x the tissue around them (tissue: ringless vessels in dark muscle, as in vivo)",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd)
 
@@ -544,6 +555,7 @@ def _cmd(a) -> int:
         surface=a.surface,
         scene=a.scene,
         appearance=a.appearance,
+        wall_contrast=a.wall_contrast,
     )
     m = run(cfg, a.out, workers=a.workers, shard=a.shard, progress=not a.quiet)
     if m is not None:

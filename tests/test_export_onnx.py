@@ -12,7 +12,7 @@ from usseg.train.checkpoint import CheckpointError, save_checkpoint
 from usseg.train.export import ExportError, export_checkpoint
 
 
-def tiny_checkpoint(path, hw=(64, 64), seed=0):
+def tiny_checkpoint(path, hw=(64, 64), seed=0, spacing=(0.15, 0.16)):
     torch.manual_seed(seed)
     cfg = preset_config("tiny")
     save_checkpoint(
@@ -22,7 +22,7 @@ def tiny_checkpoint(path, hw=(64, 64), seed=0):
             "model_config": cfg.to_dict(),
             "input_hw": list(hw),
             "preset": "tiny",
-            "pixel_spacing_mm": [0.15, 0.16],
+            "pixel_spacing_mm": list(spacing),
             "data_manifest_hash": "abc123",
             "threshold": 0.5,
             "normalisation": {"scale": 1 / 255, "offset": 0.0},
@@ -290,3 +290,9 @@ def test_ensemble_members_must_share_their_input(export_cli, tmp_path, capsys):
     assert len(err) == 1 and "input_hw" in err[0] and str(b) in err[0] and not out.exists()
     assert export_cli(["onnx", "--checkpoint", str(a), "--checkpoint", str(a), "--out", str(out)]) == 2
     assert "each once" in capsys.readouterr().err and not out.exists()
+    far = tiny_checkpoint(tmp_path / "b" / "best.pt", spacing=(0.15, 0.18))  # another data set's spacing
+    assert export_cli(["onnx", "--checkpoint", str(a), "--checkpoint", str(far), "--out", str(out)]) == 2
+    assert "pixel spacing" in capsys.readouterr().err and not out.exists()
+    near = tiny_checkpoint(tmp_path / "b" / "best.pt", spacing=(0.1502, 0.1598))  # another split of the same data
+    assert export_cli(["onnx", "--checkpoint", str(a), "--checkpoint", str(near), "--out", str(out)]) == 0
+    assert read_metadata(out)["pixel_spacing_mm"] == pytest.approx([0.1501, 0.1599])

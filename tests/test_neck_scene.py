@@ -44,3 +44,44 @@ def test_simulate_neck_with_scanner_looks_is_seeded(tmp_path, data_cli):
             a = cv2.imread(str(tmp_path / "a" / sub / f"{r['name']}.png"), cv2.IMREAD_GRAYSCALE)
             b = cv2.imread(str(tmp_path / "b" / sub / f"{r['name']}.png"), cv2.IMREAD_GRAYSCALE)
             assert np.array_equal(a, b)
+
+
+def test_region_echogenicity_is_that_below_the_last_sheet_above_the_point():
+    from usseg.phantom import Layer, region_echogenicity
+
+    flat = (Layer(depth_mm=2.0, amplitude_mm=0.0, echogenicity_below=0.4),
+            Layer(depth_mm=10.0, amplitude_mm=0.0, echogenicity_below=0.1))  # fmt: skip
+    assert region_echogenicity(flat, 0.0, 0.0, -1.0) == 1.0  # above every layer: the gel
+    assert region_echogenicity(flat, 0.0, 0.0, -5.0) == 0.4
+    assert region_echogenicity(flat, 0.0, 0.0, -12.0) == 0.1
+    tilted = (Layer(depth_mm=10.0, amplitude_mm=0.0, slope_x=0.5, echogenicity_below=0.2),)  # z = -10 + x / 2
+    assert region_echogenicity(tilted, 10.0, 0.0, -7.0) == 0.2 and region_echogenicity(tilted, -10.0, 0.0, -7.0) == 1.0
+
+
+def test_tissue_wall_contrast_changes_only_the_walls():
+    from dataclasses import replace
+
+    from usseg.phantom import region_echogenicity
+
+    gel = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
+    tissue = replace(gel, wall_contrast="tissue")
+    ratios = []
+    for k in range(10):
+        a, sa, pa, _ = plan_sweep(gel, k)
+        b, sb, pb, _ = plan_sweep(tissue, k)
+        assert sa == sb and repr(pa) == repr(pb) and a.layers == b.layers  # same scene, same probe path
+        for va, vb in zip(a.vessels, b.vessels, strict=True):
+            assert repr(replace(vb, wall_echogenicity=va.wall_echogenicity)) == repr(va)
+            x, y, z = vb.points[len(vb.points) // 2]
+            ratios.append((vb.name, vb.wall_echogenicity / region_echogenicity(b.layers, x, y, z)))
+        assert 1.0 <= a.vessels[0].wall_echogenicity <= 2.5  # the gel-relative default: a bright ring in muscle
+    carotid = [r for name, r in ratios if name == "target"]
+    assert all(0.5 <= r <= 3.0 for r in carotid) and min(carotid) < 1.0  # some ringless: no brighter than tissue
+    assert all(0.5 <= r <= 3.0 for _, r in ratios)
+
+
+def test_simulate_records_the_wall_contrast(tmp_path, data_cli):
+    args = ["simulate", "--n", "2", "--frames-per-sweep", "2", "--scene", "neck", "--wall-contrast", "tissue"]
+    assert data_cli([*args, "--quiet", "--out", tmp_path / "a"]) == 0
+    manifest = json.loads((tmp_path / "a" / "dataset.json").read_text())
+    assert manifest["generator"]["config"]["wall_contrast"] == "tissue"

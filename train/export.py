@@ -358,7 +358,8 @@ def export_checkpoint(
     return meta
 
 
-ENSEMBLE_SHARED = ("input_hw", "pixel_spacing_mm", "normalisation", "threshold")
+ENSEMBLE_SHARED = ("input_hw", "normalisation", "threshold")
+SPACING_AGREEMENT = 0.01  # members' pixel spacings (the mean over their own training split) may differ by 1 %
 
 
 def check_members_agree(ckpts: list[dict], paths: list[Path]) -> None:
@@ -371,6 +372,17 @@ def check_members_agree(ckpts: list[dict], paths: list[Path]) -> None:
                     f"{path}: {key} {value!r} differs from {paths[0]}'s {values[0]!r}; an ensemble's checkpoints "
                     f"must share {', '.join(ENSEMBLE_SHARED)} (train them with the same data and preset)"
                 )
+    spacings = [ck.get("pixel_spacing_mm") for ck in ckpts]
+    if any(v is None for v in spacings) and any(v is not None for v in spacings):
+        raise UsageError(f"{paths[spacings.index(None)]}: has no pixel spacing where the other members have one")
+    if spacings[0] is not None:
+        arr = np.asarray(spacings, float)
+        if np.abs(arr / arr.mean(0) - 1).max() > SPACING_AGREEMENT:
+            worst = int(np.abs(arr / arr.mean(0) - 1).max(1).argmax())
+            raise UsageError(
+                f"{paths[worst]}: pixel spacing {spacings[worst]} mm is more than {SPACING_AGREEMENT:.0%} off the "
+                f"members' mean {arr.mean(0).round(5).tolist()}; an ensemble's members must be trained on the same data"
+            )
 
 
 def ensemble_metadata(ckpts: list[dict], paths: list[Path]) -> dict:
@@ -378,6 +390,9 @@ def ensemble_metadata(ckpts: list[dict], paths: list[Path]) -> dict:
     hashes = {ck.get("data_manifest_hash") for ck in ckpts}
     return {
         "preset": "ensemble of " + " + ".join(str(ck.get("preset")) for ck in ckpts),
+        "pixel_spacing_mm": None
+        if ckpts[0].get("pixel_spacing_mm") is None
+        else np.mean([ck["pixel_spacing_mm"] for ck in ckpts], axis=0).tolist(),
         "trained_steps": [ck.get("step") for ck in ckpts],
         "best_val_dice": [ck.get("best_dice") for ck in ckpts],
         "data_manifest_hash": hashes.pop() if len(hashes) == 1 else None,

@@ -11,7 +11,7 @@ echogenic wall; air bubbles (strong reflectors) cast shadows.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -376,6 +376,34 @@ def _fascia(rng: np.random.Generator, depth_mm: float, amplitude: tuple, echo: t
         striation_period_mm=float(rng.uniform(0.6, 2.0)),
         striation_angle_deg=float(rng.uniform(-25.0, 25.0)),
     )
+
+
+def region_echogenicity(layers: tuple, x_mm: float, y_mm: float, z_mm: float) -> float:
+    """Echogenicity (relative to the gel) of the tissue region holding a point: the region below the last listed
+    layer whose sheet lies above it, as the renderer assigns regions; the gel's 1.0 above every layer."""
+    echo = 1.0
+    for lay in layers:
+        if z_mm < float(lay.height_mm(x_mm, y_mm)):
+            echo = lay.echogenicity_below
+    return echo
+
+
+WALL_IN_TISSUE = {"target": (0.5, 3.0), "jugular": (0.5, 2.0)}  # others (small vessels): (0.7, 3.0)
+
+
+def walls_in_their_tissue(rng: np.random.Generator, vessels: tuple, layers: tuple) -> tuple:
+    """Vessels whose diffuse wall is 0.5-3x as echogenic as the tissue around them instead of 1-3x the gel's.
+
+    In vivo a carotid in dark muscle is often ringless: only its specular top and bottom walls show, and the
+    lumen is barely darker than the tissue beside it (real recording 0024). Walls drawn relative to the gel are
+    bright rings in every simulated neck (muscle is 0.05-0.45), so a net learns "dark blob in a bright ring"."""
+    out = []
+    for v in vessels:
+        x, y, z = v.points[len(v.points) // 2]
+        lo, hi = WALL_IN_TISSUE.get(v.name, (0.7, 3.0))
+        factor = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+        out.append(replace(v, wall_echogenicity=factor * region_echogenicity(layers, x, y, z)))
+    return tuple(out)
 
 
 def neck_vessels(
