@@ -73,6 +73,7 @@ class SimConfig:
     surface: str = "mixed"  # flat | cylinder | mixed
     scene: str = "phantom"  # phantom (the paper's gel) | anatomy (in-vivo-like layers) | neck | mixed
     appearance: str = "none"  # none (as rendered) | scanner (usseg.appearance: a random scanner look per frame)
+    lateral_mm: float = 6.0  # the probe's lateral offset from the target: a smooth walk within +-lateral_mm
     wall_contrast: str = "gel"  # gel: vessel walls 1-3x the gel's echogenicity | tissue: 0.5-3x their own region's
 
     def to_dict(self) -> dict:
@@ -121,6 +122,8 @@ def check_config(cfg: SimConfig) -> None:
                 f"--radius-mm {rmax}: a vessel of this radius does not fit in a {min(cfg.depth_mm)} mm deep image; "
                 "use a smaller radius or a larger --depth-mm"
             )
+    if not (0 <= cfg.lateral_mm <= 18.0):
+        raise UsageError(f"--lateral-mm {cfg.lateral_mm}: must be within 0..18 mm (half the 37.5 mm array)")
     if not (0 <= cfg.no_vessel_rate <= 1):
         raise UsageError("--no-vessel-rate must be within 0..1")
     if not (0 <= cfg.distractor_rate <= 1):
@@ -268,7 +271,7 @@ def _plan_probe_path(cfg: SimConfig, rng: np.random.Generator, phantom: Phantom,
     y = np.linspace(-cfg.sweep_length_mm / 2, cfg.sweep_length_mm / 2, n) * (1 if rng.uniform() < 0.5 else -1)
     yaw = np.radians(_smooth_walk(rng, n, *cfg.tilt_deg)) * rng.choice([-1, 1])
     rock = np.radians(_smooth_walk(rng, n, -8.0, 8.0))  # rocking about the array axis
-    lat = _smooth_walk(rng, n, -6.0, 6.0)
+    lat = _smooth_walk(rng, n, -cfg.lateral_mm, cfg.lateral_mm)
     force = _smooth_walk(rng, n, *cfg.force_n)
     absent = rng.uniform(size=n) < cfg.no_vessel_rate
     frames = []
@@ -517,6 +520,13 @@ def add_parser(sub) -> None:
         "usseg.appearance); none: as rendered",
     )
     p.add_argument(
+        "--lateral-mm",
+        type=float,
+        default=6.0,
+        help="the probe wanders up to this far sideways off the target (default 6 mm: the vessel stays near the "
+        "image centre; 12-14 mm also puts it near the image's edge, as in real scans)",
+    )
+    p.add_argument(
         "--wall-contrast",
         choices=["gel", "tissue"],
         default="gel",
@@ -556,6 +566,7 @@ def _cmd(a) -> int:
         scene=a.scene,
         appearance=a.appearance,
         wall_contrast=a.wall_contrast,
+        lateral_mm=a.lateral_mm,
     )
     m = run(cfg, a.out, workers=a.workers, shard=a.shard, progress=not a.quiet)
     if m is not None:

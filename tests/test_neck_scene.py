@@ -85,3 +85,34 @@ def test_simulate_records_the_wall_contrast(tmp_path, data_cli):
     assert data_cli([*args, "--quiet", "--out", tmp_path / "a"]) == 0
     manifest = json.loads((tmp_path / "a" / "dataset.json").read_text())
     assert manifest["generator"]["config"]["wall_contrast"] == "tissue"
+
+
+def test_lateral_mm_moves_the_target_towards_the_image_edges():
+    from dataclasses import replace
+
+    cfg = SimConfig(n=240, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=5)
+
+    def offsets(c):  # the target's axis across the image (mm from the array centre) in every frame with it
+        out = []
+        for k in range(30):
+            phantom, _, poses, _ = plan_sweep(c, k)
+            target = phantom.vessels[0]
+            for p in poses:
+                if not p["absent"]:
+                    T = np.asarray(p["T"])
+                    _, s, _, _ = target.closest(T[:3, 3][None])
+                    out.append(float(T[:3, 0] @ (target.point_at(float(s[0])) - T[:3, 3])))
+        return np.abs(out)
+
+    near, wide = offsets(cfg), offsets(replace(cfg, lateral_mm=13.0))
+    assert near.max() < 7.0  # the default keeps the carotid near the middle (the +-6 mm walk)
+    assert np.percentile(wide, 90) > 9.0 and 12.0 < wide.max() < 18.75  # beside the edge of the 37.5 mm array too
+    a, _, pa, _ = plan_sweep(cfg, 3)
+    b, _, pb, _ = plan_sweep(replace(cfg, lateral_mm=13.0), 3)
+    assert repr(a) == repr(b) and [p["force_n"] for p in pa] == [p["force_n"] for p in pb]  # only the path moves
+
+
+def test_lateral_mm_out_of_range_is_refused(tmp_path, data_cli, capsys):
+    assert data_cli(["simulate", "--n", "2", "--lateral-mm", "25", "--out", tmp_path / "x", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--lateral-mm 25" in err[0] and not (tmp_path / "x").exists()
