@@ -1,7 +1,7 @@
 """Per-frame cost of the centreline optimiser and of the whole closed loop.
 
     python benchmarks/bench_closed_loop.py [--model M.onnx] [--robot mujoco|kinematic] [--length-mm 60]
-        [--realism paper] [--estimator usseg]
+        [--realism paper] [--estimator usseg] [--spin off|on|both]
 
 Prints median and p95 ms of: the Eq. 6 solve on a full ring buffer (tick-tock
 SLSQP, analytic gradients) and, from one real sweep, render / segment / fit /
@@ -10,8 +10,11 @@ control and their sum per image frame (the paper's loop: 32 ms; the goal:
 
 With ``--realism`` a second sweep runs the same world through the profile's
 error sources (compute time not simulated, so both process every frame) and
-the per-part difference is what the realism costs per frame. Timings are
-wall-clock on whatever machine runs it: say whether it was loaded.
+the per-part difference is what the realism costs per frame. ``--spin both``
+times the model's sweep with onnxruntime's idle worker threads blocking (off,
+as ``usseg-eval`` runs) and spinning (on), alternately, twice each, in one
+process. Timings are wall-clock on whatever machine runs it: say whether it
+was loaded.
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ def main() -> None:
     )
     ap.add_argument("--realism", default="", help="also time a sweep under this profile (paper, invivo)")
     ap.add_argument("--estimator", default="usseg", help="paper or usseg")
+    ap.add_argument("--spin", choices=("off", "on", "both"), default="off", help="onnxruntime worker spinning")
     args = ap.parse_args()
 
     opt = bench_optimiser()
@@ -78,7 +82,7 @@ def main() -> None:
     from usseg.eval.segmenters import ModelSegmenter
 
     threads = args.threads or min(os.cpu_count() or 1, 4)
-    seg = ModelSegmenter(args.model, threads=threads) if args.model else None
+    seg = ModelSegmenter(args.model, threads=threads, spin=args.spin == "on") if args.model else None
     centerline, planner = estimator_params(args.estimator)
     spec = SweepSpec(
         robot=args.robot,
@@ -89,6 +93,13 @@ def main() -> None:
         planner=planner,
     )
     run_sweep(SweepSpec(robot=args.robot, length_mm=5.0), segmenter=seg)  # warm-up (numba, onnxruntime)
+    if args.model and args.spin == "both":
+        spinning = ModelSegmenter(args.model, threads=threads, spin=True)
+        run_sweep(SweepSpec(robot=args.robot, length_mm=5.0), segmenter=spinning)
+        for _ in range(2):
+            for label, s in (("spin off", seg), ("spin on", spinning)):
+                time_sweep(spec, s, f"ideal, {label}")
+        return
     base = time_sweep(spec, seg, "ideal")
     if args.realism:
         r = replace(profile(args.realism), compute="none")

@@ -1,7 +1,7 @@
 """Zero-shot: the simulation-only pre-training, scored on real recordings, over several training seeds.
 
     python benchmarks/zero_shot.py [--data DIR] [--out outputs/zero_shot] [--seeds 0,1,2] [--ensemble K]
-        [--frames 1600] [--steps 800] [--sim-seed 11] [--vessel-free DIR] [--torch-threads N]
+        [--checkpoint best.pt|last.pt] [--frames 1600] [--steps 800] [--sim-seed 11] [--vessel-free DIR] [--torch-threads N]
         [-- extra usseg-data simulate options]
 
 The first two stages of ``scripts/train_carotid.sh``: its simulated neck views (``NECK``, the same options;
@@ -21,6 +21,9 @@ seed and not in the next; the mean of several is what holds.
 Runs one training at a time (two side by side on a 2-core machine are each ~5.5x slower) and resumes: a seed
 already scored is kept, a killed training continues. Writes ``OUT/summary.json``, ``OUT/table.md`` and
 ``OUT/zero_shot.png`` (Dice per recording and seed); per seed ``OUT/pre_sK/`` (checkpoints, ``real.json``).
+``--checkpoint last.pt`` scores the end of each schedule instead (trainings already done are reused) and
+writes the same files with a ``_last`` suffix: best.pt is chosen on simulated validation frames, which can
+pick a step that is far worse on real ones. ``model.onnx`` in a seed's folder is the checkpoint scored last.
 """
 
 from __future__ import annotations
@@ -170,6 +173,13 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--out", type=Path, default=Path("outputs/zero_shot"))
     ap.add_argument("--seeds", default="0,1,2", help="training seeds (default 0,1,2)")
     ap.add_argument("--ensemble", type=int, default=1, metavar="K", help="also score groups of K seeds as one model")
+    ap.add_argument(
+        "--checkpoint",
+        choices=("best.pt", "last.pt"),
+        default="best.pt",
+        help="which checkpoint of each training to score (default best.pt, the one the recipe fine-tunes from; "
+        "last.pt: the end of the schedule; scores of the other are kept, with a _last suffix)",
+    )
     ap.add_argument("--frames", type=int, default=1600, help="simulated frames (default: the recipe's 1600)")
     ap.add_argument("--steps", type=int, default=800, help="pre-training steps (default: the recipe's 800)")
     ap.add_argument("--sim-seed", type=int, default=11, help="seed of the simulated views (default: the recipe's 11)")
@@ -178,6 +188,7 @@ def main(argv: list[str]) -> int:
     a = ap.parse_args(argv)
     seeds = parse_seeds(a.seeds)
     groups = ensembles_of(seeds, a.ensemble)
+    tag = "" if a.checkpoint == "best.pt" else "_last"
     if a.frames < 8 or a.steps < 1:
         raise UsageError("--frames must be at least 8 (one sweep) and --steps at least 1")
     if not (a.data / "images").is_dir():
@@ -198,15 +209,16 @@ def main(argv: list[str]) -> int:
     rows = []
     for k, seed in enumerate(seeds, 1):
         run = a.out / f"pre_s{seed}"
-        row_path = run / "zero_shot.json"
+        row_path = run / f"zero_shot{tag}.json"
         if row_path.is_file():
             rows.append(json.loads(row_path.read_text()))
             continue
-        print(f"[{k}/{len(seeds)}] seed {seed}: {a.steps} steps of pre-training ...", flush=True)
+        todo = f"{a.steps} steps of pre-training" if steps_done(run) < a.steps else f"scoring its {a.checkpoint}"
+        print(f"[{k}/{len(seeds)}] seed {seed}: {todo} ...", flush=True)
         t0 = time.perf_counter()
         pretrain(run, sim, a.steps, seed, a.torch_threads)
-        dice = score(run, a.data, a.data, None, checkpoint="best.pt", name="real")  # as the recipe exports
-        free = vessel_free_score(run, a.vessel_free, None, "vessel_free") if a.vessel_free else None
+        dice = score(run, a.data, a.data, None, checkpoint=a.checkpoint, name=f"real{tag}")
+        free = vessel_free_score(run, a.vessel_free, None, f"vessel_free{tag}") if a.vessel_free else None
         row = seed_row(seed, dice, free, (time.perf_counter() - t0) / 60)
         atomic_write_json(row_path, row)
         rows.append(row)
@@ -216,26 +228,27 @@ def main(argv: list[str]) -> int:
             flush=True,
         )  # fmt: skip
     for k, group in enumerate(groups, 1):
-        folder = a.out / ("ens_s" + "_".join(map(str, group)))
+        folder = a.out / ("ens_s" + "_".join(map(str, group)) + tag)
         row_path = folder / "zero_shot.json"
         if row_path.is_file():
             rows.append(json.loads(row_path.read_text()))
             continue
         folder.mkdir(exist_ok=True)
         members = [a.out / f"pre_s{seed}" for seed in group]
-        dice = score(folder, a.data, a.data, None, checkpoint="best.pt", name="real", members=members)
+        dice = score(folder, a.data, a.data, None, checkpoint=a.checkpoint, name="real", members=members)
         free = vessel_free_score(folder, a.vessel_free, None, "vessel_free") if a.vessel_free else None
         row = seed_row(group, dice, free, sum(r["minutes"] for r in rows if r.get("seed") in group))
         atomic_write_json(row_path, row)
         rows.append(row)
         print(f"[ensemble {k}/{len(groups)}] {label(row)}: mean {row['mean_of_recordings']:.3f}, worst "
               f"{row['worst']:.3f}", flush=True)  # fmt: skip
-    summary = {**plan, "goals": GOALS, "seeds": [r for r in rows if "seed" in r],
+    summary = {**plan, "checkpoint": a.checkpoint, "goals": GOALS, "seeds": [r for r in rows if "seed" in r],
                "ensembles": [r for r in rows if "seeds" in r]}  # fmt: skip
-    atomic_write_json(a.out / "summary.json", summary)
-    atomic_write_text(a.out / "table.md", table_md(rows))
-    plot(rows, a.out / "zero_shot.png")
-    print(table_md(rows) + f"-> {a.out / 'summary.json'}, {a.out / 'table.md'}, {a.out / 'zero_shot.png'}")
+    outs = [a.out / f"summary{tag}.json", a.out / f"table{tag}.md", a.out / f"zero_shot{tag}.png"]
+    atomic_write_json(outs[0], summary)
+    atomic_write_text(outs[1], table_md(rows))
+    plot(rows, outs[2])
+    print(table_md(rows) + "-> " + ", ".join(map(str, outs)))
     return 0
 
 

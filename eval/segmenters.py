@@ -48,8 +48,8 @@ class OracleSegmenter:
 class ModelSegmenter:
     """An exported ONNX model through ``usseg.inference.SegmentationModel``."""
 
-    def __init__(self, path: str, threads: int = 1):
-        self.model = SegmentationModel(path, threads=threads)
+    def __init__(self, path: str, threads: int = 1, spin: bool = False):
+        self.model = SegmentationModel(path, threads=threads, spin=spin)
 
     def check_frame_size(self, shape_hw: tuple[int, int]) -> str:
         mh, mw = self.model.input_hw
