@@ -24,9 +24,10 @@
   refused as a broken checkpoint, not blamed on onnxruntime.
 * Several checkpoints (``MeanProbability``) export as one model whose logit is
   that of the members' mean probability: simulation-only trainings that differ
-  only in their seed disagree on real frames (zero-shot Dice 0.68-0.84 by seed,
-  issue 12) and their mean is steadier than any one of them. The members must
-  share input size, spacing, normalisation and threshold.
+  only in their seed disagree on real frames (zero-shot Dice 0.26-0.88 over nine
+  seeds, issue 12), and three-member ensembles of them vary less (SD 0.067
+  against 0.118). The members must share input size, normalisation and
+  threshold, and their pixel spacing to 1 %.
 * The usseg metadata (input size, spacing, normalisation, threshold, preset,
   data manifest hash, verification result) goes into ``metadata_props``; the
   file is written to a temporary name and renamed, so a good model is never
