@@ -104,6 +104,16 @@ def seed_row(seed: int | list[int], dice: dict[str, float], free: dict | None, m
             "meets_goal": bool(np.mean(vals) >= GOALS["mean"] and min(vals) >= GOALS["worst"])}  # fmt: skip
 
 
+def scored_row(folder: Path, tag: str, seed: int | list[int], members: list[Path] | None, a, seconds: float) -> dict:
+    """Score ``folder``'s checkpoint (or the ensemble of ``members``') on the real recordings and the vessel-free
+    views, and keep the row as ``folder/zero_shot{tag}.json`` (what a resumed run reads back)."""
+    dice = score(folder, a.data, a.data, None, checkpoint=a.checkpoint, name=f"real{tag}", members=members)
+    free = vessel_free_score(folder, a.vessel_free, None, f"vessel_free{tag}") if a.vessel_free else None
+    row = seed_row(seed, dice, free, seconds / 60)
+    atomic_write_json(folder / f"zero_shot{tag}.json", row)
+    return row
+
+
 def table_md(rows: list[dict]) -> str:
     recs = list(rows[0]["dice_per_recording"])
     head = (
@@ -209,36 +219,29 @@ def main(argv: list[str]) -> int:
     rows = []
     for k, seed in enumerate(seeds, 1):
         run = a.out / f"pre_s{seed}"
-        row_path = run / f"zero_shot{tag}.json"
-        if row_path.is_file():
-            rows.append(json.loads(row_path.read_text()))
+        if (run / f"zero_shot{tag}.json").is_file():
+            rows.append(json.loads((run / f"zero_shot{tag}.json").read_text()))
             continue
         todo = f"{a.steps} steps of pre-training" if steps_done(run) < a.steps else f"scoring its {a.checkpoint}"
         print(f"[{k}/{len(seeds)}] seed {seed}: {todo} ...", flush=True)
         t0 = time.perf_counter()
         pretrain(run, sim, a.steps, seed, a.torch_threads)
-        dice = score(run, a.data, a.data, None, checkpoint=a.checkpoint, name=f"real{tag}")
-        free = vessel_free_score(run, a.vessel_free, None, f"vessel_free{tag}") if a.vessel_free else None
-        row = seed_row(seed, dice, free, (time.perf_counter() - t0) / 60)
-        atomic_write_json(row_path, row)
+        row = scored_row(run, tag, seed, None, a, time.perf_counter() - t0)
         rows.append(row)
         print(
-            "    " + " ".join(f"{short(r)} {v:.3f}" for r, v in dice.items())
+            "    " + " ".join(f"{short(r)} {v:.3f}" for r, v in row["dice_per_recording"].items())
             + f" | mean {row['mean_of_recordings']:.3f}, worst {row['worst']:.3f} ({row['minutes']:.1f} min)",
             flush=True,
         )  # fmt: skip
     for k, group in enumerate(groups, 1):
         folder = a.out / ("ens_s" + "_".join(map(str, group)) + tag)
-        row_path = folder / "zero_shot.json"
-        if row_path.is_file():
-            rows.append(json.loads(row_path.read_text()))
+        if (folder / "zero_shot.json").is_file():
+            rows.append(json.loads((folder / "zero_shot.json").read_text()))
             continue
         folder.mkdir(exist_ok=True)
         members = [a.out / f"pre_s{seed}" for seed in group]
-        dice = score(folder, a.data, a.data, None, checkpoint=a.checkpoint, name="real", members=members)
-        free = vessel_free_score(folder, a.vessel_free, None, "vessel_free") if a.vessel_free else None
-        row = seed_row(group, dice, free, sum(r["minutes"] for r in rows if r.get("seed") in group))
-        atomic_write_json(row_path, row)
+        minutes = sum(r["minutes"] for r in rows if r.get("seed") in group)
+        row = scored_row(folder, "", group, members, a, 60 * minutes)
         rows.append(row)
         print(f"[ensemble {k}/{len(groups)}] {label(row)}: mean {row['mean_of_recordings']:.3f}, worst "
               f"{row['worst']:.3f}", flush=True)  # fmt: skip

@@ -321,13 +321,13 @@ def export_checkpoint(
     members = [model_from_checkpoint(ck, str(p)) for ck, p in zip(ckpts, paths)]
     ckpt = ckpts[0]
     if len(paths) == 1:
-        checkpoint, model = paths[0], members[0]
+        source, model = str(paths[0]), members[0]
     else:
         check_members_agree(ckpts, paths)
-        checkpoint, model = Path(f"the ensemble of {', '.join(map(str, paths))}"), MeanProbability(members)
+        source, model = f"the ensemble of {', '.join(map(str, paths))}", MeanProbability(members)
     input_hw = tuple(int(v) for v in ckpt["input_hw"])
     if input_hw[0] % model.size_divisor or input_hw[1] % model.size_divisor:
-        raise ExportError(f"{checkpoint}: input size {input_hw} is not divisible by {model.size_divisor}")
+        raise ExportError(f"{source}: input size {input_hw} is not divisible by {model.size_divisor}")
     meta = build_metadata(ckpt)
     if len(paths) > 1:
         meta.update(ensemble_metadata(ckpts, paths))
@@ -337,7 +337,7 @@ def export_checkpoint(
         checks = verify(model, data, input_hw, frames=frames, threshold=meta["threshold"])
     except NonFiniteNetwork as e:
         raise NonFiniteNetwork(
-            f"{checkpoint}: {e} on the verification frames: the checkpoint is broken, not the export; "
+            f"{source}: {e} on the verification frames: the checkpoint is broken, not the export; "
             f"export another checkpoint"
         ) from None
     for c in checks:
@@ -378,8 +378,9 @@ def check_members_agree(ckpts: list[dict], paths: list[Path]) -> None:
         raise UsageError(f"{paths[spacings.index(None)]}: has no pixel spacing where the other members have one")
     if spacings[0] is not None:
         arr = np.asarray(spacings, float)
-        if np.abs(arr / arr.mean(0) - 1).max() > SPACING_AGREEMENT:
-            worst = int(np.abs(arr / arr.mean(0) - 1).max(1).argmax())
+        off = np.abs(arr / arr.mean(0) - 1).max(1)  # each member's largest relative deviation
+        if off.max() > SPACING_AGREEMENT:
+            worst = int(off.argmax())
             raise UsageError(
                 f"{paths[worst]}: pixel spacing {spacings[worst]} mm is more than {SPACING_AGREEMENT:.0%} off the "
                 f"members' mean {arr.mean(0).round(5).tolist()}; an ensemble's members must be trained on the same data"

@@ -4,8 +4,9 @@
         [--int8 --calibration DIR]
 
 Several ``--checkpoint`` give one model whose probability is the mean of theirs
-(an ensemble: steadier zero-shot than any one simulation-only training, at the
-members' summed latency). The fp32 model is always written (after verification). ``--fp16`` and
+(an ensemble: its zero-shot Dice varies less from draw to draw than one
+simulation-only training's, at the members' summed latency). The fp32 model is
+always written (after verification). ``--fp16`` and
 ``--int8`` add ``MODEL.fp16.onnx`` / ``MODEL.int8.onnx`` beside it and report
 their Dice change on the calibration / validation folder and their latency.
 """

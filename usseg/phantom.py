@@ -388,7 +388,8 @@ def region_echogenicity(layers: tuple, x_mm: float, y_mm: float, z_mm: float) ->
     return echo
 
 
-WALL_IN_TISSUE = {"target": (0.5, 3.0), "jugular": (0.5, 2.0)}  # others (small vessels): (0.7, 3.0)
+WALL_IN_TISSUE = {"target": (0.5, 3.0), "jugular": (0.5, 2.0)}  # wall / tissue echogenicity, by vessel name
+WALL_IN_TISSUE_OTHER = (0.7, 3.0)  # small vessels
 
 
 def walls_in_their_tissue(rng: np.random.Generator, vessels: tuple, layers: tuple) -> tuple:
@@ -400,7 +401,7 @@ def walls_in_their_tissue(rng: np.random.Generator, vessels: tuple, layers: tupl
     out = []
     for v in vessels:
         x, y, z = v.points[len(v.points) // 2]
-        lo, hi = WALL_IN_TISSUE.get(v.name, (0.7, 3.0))
+        lo, hi = WALL_IN_TISSUE.get(v.name, WALL_IN_TISSUE_OTHER)
         factor = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
         out.append(replace(v, wall_echogenicity=factor * region_echogenicity(layers, x, y, z)))
     return tuple(out)
