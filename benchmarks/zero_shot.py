@@ -1,12 +1,13 @@
 """Zero-shot: the simulation-only pre-training, scored on real recordings, over several training seeds.
 
     python benchmarks/zero_shot.py [--data DIR] [--out outputs/zero_shot] [--seeds 0,1,2] [--ensemble K]
-        [--checkpoint best.pt|last.pt] [--frames 1600] [--steps 800] [--sim-seed 11] [--vessel-free DIR] [--torch-threads N]
-        [-- extra usseg-data simulate options]
+        [--checkpoint best.pt|last.pt|last.pt:optimiser] [--frames 1600] [--frames-per-sweep 8] [--steps 800] [--sim-seed 11]
+        [--weight-ema DECAY] [--vessel-free DIR] [--torch-threads N] [-- extra usseg-data simulate options]
 
 The first two stages of ``scripts/train_carotid.sh``: its simulated neck views (``NECK``, the same options;
-``--frames`` of them, 8 per sweep, ``--sim-seed``, 10 % beside the artery), then ``usseg-train`` for
-``--steps`` steps with each training seed. Each seed's best.pt (the checkpoint the recipe fine-tunes from) is
+``--frames`` of them, ``--frames-per-sweep`` per scene (8), ``--sim-seed``, 10 % beside the artery), then
+``usseg-train`` for ``--steps`` steps with each training seed (``--weight-ema``: its moving average of the
+weights is the model). Each seed's best.pt (the checkpoint the recipe fine-tunes from) is
 exported and scored with ``usseg-eval segment`` on every recording of ``--data`` (blob tracking within a
 recording), and on ``--vessel-free`` views (``usseg-data vessel-free``; ``--track none``) when given: how
 many of them the model reports a vessel in. The spread between seeds is part of the result: the goal (issue
@@ -23,7 +24,9 @@ already scored is kept, a killed training continues. Writes ``OUT/summary.json``
 ``OUT/zero_shot.png`` (Dice per recording and seed); per seed ``OUT/pre_sK/`` (checkpoints, ``real.json``).
 ``--checkpoint last.pt`` scores the end of each schedule instead (trainings already done are reused) and
 writes the same files with a ``_last`` suffix: best.pt is chosen on simulated validation frames, which can
-pick a step that is far worse on real ones. ``model.onnx`` in a seed's folder is the checkpoint scored last.
+pick a step that is far worse on real ones. ``--checkpoint last.pt:optimiser`` scores, for runs trained with
+``--weight-ema``, the optimiser's own weights of the same last step (``_last_optimiser`` files): the average and
+the weights it averages, from one training. ``model.onnx`` in a seed's folder is the checkpoint scored last.
 """
 
 from __future__ import annotations
@@ -42,11 +45,13 @@ from label_efficiency import main_one_line, recordings_of, score, short, steps_d
 from usseg.atomic import atomic_write_json, atomic_write_text
 from usseg.cli_util import run_cli
 from usseg.errors import UsageError
+from usseg.train.checkpoint import load_checkpoint, save_checkpoint
 
 # scripts/train_carotid.sh's NECK array (tests/test_sim_to_real_tools.py checks that the two agree)
 NECK = ["--scene", "neck", "--appearance", "scanner", "--workers", "2", "--radius-mm", "2.5:5.5", "--gain-db=-20:4",
         "--dynamic-range-db", "55:95", "--tilt-deg", "0:25", "--quiet"]  # fmt: skip
 GOALS = {"mean": 0.85, "worst": 0.75}
+OPTIMISER = "last.pt:optimiser"  # --checkpoint choice: last.pt's train_model
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -59,26 +64,27 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def simulate(out: Path, frames: int, seed: int, extra: list[str]) -> Path:
+def simulate(out: Path, frames: int, seed: int, extra: list[str], per_sweep: int = 8) -> Path:
     """The recipe's simulated pre-training views (skipped when ``out`` is complete; ``simulate`` resumes)."""
     if not (out / "dataset.json").is_file():
         exe = Path(sys.executable).parent
         subprocess.run(
             [str(exe / "usseg-data"), "simulate", "--out", str(out), *NECK, "--n", str(frames),
-             "--frames-per-sweep", "8", "--seed", str(seed), "--no-vessel-rate", "0.1", *extra],
+             "--frames-per-sweep", str(per_sweep), "--seed", str(seed), "--no-vessel-rate", "0.1", *extra],
             check=True,
         )  # fmt: skip
     return out
 
 
-def pretrain(run: Path, sim: Path, steps: int, seed: int, threads: int) -> None:
+def pretrain(run: Path, sim: Path, steps: int, seed: int, threads: int, weight_ema: float = 0.0) -> None:
     if steps_done(run) >= steps:
         return
     resume = ["--resume"] if (run / "last.pt").exists() else []
+    ema = ["--weight-ema", str(weight_ema)] if weight_ema else []
     with open(run.parent / f"{run.name}_train.log", "a") as log:
         subprocess.run(
             [*train_command(threads), "--data", str(sim), "--out", str(run), "--max-steps", str(steps),
-             "--val-every", "100", "--seed", str(seed), "--no-progress", *resume],
+             "--val-every", "100", "--seed", str(seed), "--no-progress", *ema, *resume],
             check=True, stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip
 
@@ -104,10 +110,29 @@ def seed_row(seed: int | list[int], dice: dict[str, float], free: dict | None, m
             "meets_goal": bool(np.mean(vals) >= GOALS["mean"] and min(vals) >= GOALS["worst"])}  # fmt: skip
 
 
+TAGS = {"best.pt": "", "last.pt": "_last", OPTIMISER: "_last_optimiser"}
+
+
+def checkpoint_file(run: Path, choice: str) -> str:
+    """The file name of ``choice`` in ``run``; for OPTIMISER, ``last_optimiser.pt`` is written from last.pt:
+    its ``train_model`` (the optimiser's weights of a --weight-ema run) as the model."""
+    if choice != OPTIMISER:
+        return choice
+    ckpt = load_checkpoint(run / "last.pt")
+    if "train_model" not in ckpt:
+        raise UsageError(
+            f"{run / 'last.pt'}: trained without --weight-ema, so its model is the optimiser's; use --checkpoint last.pt"
+        )
+    rest = {k: v for k, v in ckpt.items() if k not in ("format", "model", "train_model")}
+    save_checkpoint(run / "last_optimiser.pt", {**rest, "model": ckpt["train_model"]})
+    return "last_optimiser.pt"
+
+
 def scored_row(folder: Path, tag: str, seed: int | list[int], members: list[Path] | None, a, seconds: float) -> dict:
     """Score ``folder``'s checkpoint (or the ensemble of ``members``') on the real recordings and the vessel-free
     views, and keep the row as ``folder/zero_shot{tag}.json`` (what a resumed run reads back)."""
-    dice = score(folder, a.data, a.data, None, checkpoint=a.checkpoint, name=f"real{tag}", members=members)
+    (name,) = {checkpoint_file(run, a.checkpoint) for run in (members or [folder])}  # the same name in each
+    dice = score(folder, a.data, a.data, None, checkpoint=name, name=f"real{tag}", members=members)
     free = vessel_free_score(folder, a.vessel_free, None, f"vessel_free{tag}") if a.vessel_free else None
     row = seed_row(seed, dice, free, seconds / 60)
     atomic_write_json(folder / f"zero_shot{tag}.json", row)
@@ -185,29 +210,43 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--ensemble", type=int, default=1, metavar="K", help="also score groups of K seeds as one model")
     ap.add_argument(
         "--checkpoint",
-        choices=("best.pt", "last.pt"),
+        choices=tuple(TAGS),
         default="best.pt",
         help="which checkpoint of each training to score (default best.pt, the one the recipe fine-tunes from; "
-        "last.pt: the end of the schedule; scores of the other are kept, with a _last suffix)",
+        f"last.pt: the end of the schedule; {OPTIMISER}: the optimiser's own weights at the end of a --weight-ema "
+        "run, not their average; scores of each are kept apart, with a _last or _last_optimiser suffix)",
     )
     ap.add_argument("--frames", type=int, default=1600, help="simulated frames (default: the recipe's 1600)")
+    ap.add_argument(
+        "--frames-per-sweep", type=int, default=8, help="views per simulated scene (default: the recipe's 8)"
+    )
     ap.add_argument("--steps", type=int, default=800, help="pre-training steps (default: the recipe's 800)")
     ap.add_argument("--sim-seed", type=int, default=11, help="seed of the simulated views (default: the recipe's 11)")
     ap.add_argument("--vessel-free", type=Path, default=None, metavar="DIR", help="real vessel-free views to score")
     ap.add_argument("--torch-threads", type=int, default=0, help="threads per training run (0: the trainer's default)")
+    ap.add_argument(
+        "--weight-ema", type=float, default=0.0, metavar="DECAY", help="usseg-train --weight-ema (default 0: off)"
+    )
     a = ap.parse_args(argv)
     seeds = parse_seeds(a.seeds)
     groups = ensembles_of(seeds, a.ensemble)
-    tag = "" if a.checkpoint == "best.pt" else "_last"
-    if a.frames < 8 or a.steps < 1:
-        raise UsageError("--frames must be at least 8 (one sweep) and --steps at least 1")
+    tag = TAGS[a.checkpoint]
+    if a.checkpoint == OPTIMISER and not a.weight_ema:
+        raise UsageError(f"--checkpoint {OPTIMISER} needs runs trained with --weight-ema (give the same as theirs)")
+    if not 0 <= a.weight_ema < 1:
+        raise UsageError(f"--weight-ema {a.weight_ema}: must be within [0, 1) (0: off), e.g. 0.995")
+    if a.frames_per_sweep < 1 or a.frames < a.frames_per_sweep or a.steps < 1:
+        raise UsageError(
+            "--frames must be at least --frames-per-sweep (one scene), --frames-per-sweep and --steps at least 1"
+        )
     if not (a.data / "images").is_dir():
         raise UsageError(f"--data {a.data}: no images/ folder (is ../shared present?); give a labelled folder")
     recordings_of(a.data)  # one clear line for a folder without recordings, before any simulation
     if a.vessel_free is not None and not (a.vessel_free / "images").is_dir():
         raise UsageError(f"--vessel-free {a.vessel_free}: no images/ folder; make one with usseg-data vessel-free")
     plan = {"frames": a.frames, "steps": a.steps, "sim_seed": a.sim_seed, "neck": NECK, "simulate_args": extra,
-            "data": str(a.data)}  # fmt: skip
+            "data": str(a.data), **({"weight_ema": a.weight_ema} if a.weight_ema else {}),
+            **({"frames_per_sweep": a.frames_per_sweep} if a.frames_per_sweep != 8 else {})}  # fmt: skip
     a.out.mkdir(parents=True, exist_ok=True)
     plan_path = a.out / "plan.json"
     if plan_path.is_file() and json.loads(plan_path.read_text()) != plan:
@@ -215,7 +254,7 @@ def main(argv: list[str]) -> int:
             f"{a.out}: holds a zero-shot run with other settings ({plan_path}); use another --out or the same options"
         )
     atomic_write_json(plan_path, plan)
-    sim = simulate(a.out / "sim", a.frames, a.sim_seed, extra)
+    sim = simulate(a.out / "sim", a.frames, a.sim_seed, extra, a.frames_per_sweep)
     rows = []
     for k, seed in enumerate(seeds, 1):
         run = a.out / f"pre_s{seed}"
@@ -225,7 +264,7 @@ def main(argv: list[str]) -> int:
         todo = f"{a.steps} steps of pre-training" if steps_done(run) < a.steps else f"scoring its {a.checkpoint}"
         print(f"[{k}/{len(seeds)}] seed {seed}: {todo} ...", flush=True)
         t0 = time.perf_counter()
-        pretrain(run, sim, a.steps, seed, a.torch_threads)
+        pretrain(run, sim, a.steps, seed, a.torch_threads, a.weight_ema)
         row = scored_row(run, tag, seed, None, a, time.perf_counter() - t0)
         rows.append(row)
         print(

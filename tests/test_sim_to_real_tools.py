@@ -207,7 +207,10 @@ def test_carotid_cv_refuses_negatives_without_a_folder(folders, args, says, tmp_
         ("four", ["--seeds", "0,0"], "each >= 0 and once"),
         ("four", ["--seeds", "a"], "expected whole numbers"),
         ("one", [], "at least two"),  # scored by recording: one recording is refused before simulating
-        ("four", ["--frames", "4"], "at least 8"),
+        ("four", ["--frames", "4"], "at least --frames-per-sweep"),
+        ("four", ["--frames-per-sweep", "0"], "--frames-per-sweep and --steps at least 1"),
+        ("four", ["--weight-ema", "1"], "--weight-ema 1.0: must be within [0, 1)"),
+        ("four", ["--checkpoint", "last.pt:optimiser"], "needs runs trained with --weight-ema"),
         ("four", ["--seeds", "0,1,2,3", "--ensemble", "3"], "must split into groups of 3"),
         ("four", ["--ensemble", "0"], "must split into groups of 0"),
     ],

@@ -158,3 +158,37 @@ def test_frame_split_option(train_cli, data, tmp_path):
     assert train_cli(["--data", data, "--out", run, "--max-steps", 1, "--split", "frame", *TINY]) == 0
     split = json.loads((run / "split.json").read_text())
     assert split["mode"] == "frame" and len(split["val"]) == round(0.1 * 24)
+
+
+def test_weight_ema_delivers_the_average_and_trains_as_without(train_cli, data, tmp_path):
+    """--weight-ema: train_model is what the same run without it gives, model is the moving average of
+    the optimiser's weights (d ramped as min(D, (1+k)/(10+k))), and --resume continues both."""
+    base = tmp_path / "base"
+    assert train_cli(["--data", data, "--out", base, "--max-steps", 2, *TINY]) == 0
+    common = ["--data", data, "--init", base / "last.pt", "--final-decay", "0", "--seed", 1, *TINY]
+
+    def load(run):
+        return torch.load(run / "last.pt", weights_only=True)
+
+    plain = []  # the optimiser's weights after steps 1, 2, 3
+    for steps in (1, 2, 3):
+        resume = ["--resume"] if steps > 1 else []
+        assert train_cli([*common, "--out", tmp_path / "plain", "--max-steps", steps, *resume]) == 0
+        plain.append(load(tmp_path / "plain")["model"])
+    ema_args = [*common, "--weight-ema", "0.2"]
+    assert train_cli([*ema_args, "--out", tmp_path / "ema", "--max-steps", 3]) == 0
+    assert train_cli([*ema_args, "--out", tmp_path / "part", "--max-steps", 2]) == 0
+    assert train_cli([*ema_args, "--out", tmp_path / "part", "--max-steps", 3, "--resume"]) == 0
+    ema, part = load(tmp_path / "ema"), load(tmp_path / "part")
+    avg = {k: v.clone() for k, v in load(base)["model"].items()}
+    for k_step, w in enumerate(plain, start=1):
+        d = min(0.2, (1 + k_step) / (10 + k_step))
+        avg = {k: d * avg[k] + (1 - d) * w[k] for k in avg}
+    for k in avg:
+        assert torch.allclose(ema["train_model"][k], plain[-1][k], atol=1e-5), k
+        assert torch.allclose(ema["model"][k], avg[k], atol=1e-5), k
+        assert torch.allclose(part["model"][k], ema["model"][k], atol=1e-5), k
+        assert torch.allclose(part["train_model"][k], ema["train_model"][k], atol=1e-5), k
+    assert any(not torch.allclose(ema["model"][k], plain[-1][k], atol=1e-4) for k in avg)
+    assert "train_model" not in load(tmp_path / "plain")
+    assert train_cli([*common, "--out", tmp_path / "bad", "--max-steps", 1, "--weight-ema", "1"]) == 2

@@ -2,7 +2,9 @@
 
 Layout (``format = "usseg-checkpoint"``)::
 
-    model        state dict (DDP "module." / compile "_orig_mod." prefixes stripped)
+    model        state dict (DDP "module." / compile "_orig_mod." prefixes stripped): the network
+                 that validation, export and --init use (with --weight-ema, the moving average)
+    train_model  only with --weight-ema: the optimiser's own weights, which --resume continues
     optimizer    Adam state       scheduler   ReduceLROnPlateau state
     epoch, step, wall_s, best_dice, loss_ema
     config       the resolved training config (dict)

@@ -97,6 +97,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FRACTION",
         help="lr / 10 for the last FRACTION of the run's budget (default %(default)s; 0: the paper's rule only)",
     )
+    o.add_argument(
+        "--weight-ema",
+        type=float,
+        default=D.weight_ema,
+        metavar="DECAY",
+        help="keep an exponential moving average of the weights with this decay per step and deliver it "
+        "(validation, best.pt's and last.pt's model, export); 0 (default): off; e.g. 0.995",
+    )
     o.add_argument("--epochs", type=int, default=D.epochs, help="stop after N epochs (0: no limit)")
     o.add_argument("--max-steps", type=int, default=D.max_steps, help="stop after N steps (0: no limit)")
     o.add_argument(
@@ -159,6 +167,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         plateau_window=args.plateau_window,
         loss=args.loss,
         final_decay=args.final_decay,
+        weight_ema=args.weight_ema,
         epochs=args.epochs,
         max_steps=args.max_steps,
         max_minutes=args.max_minutes,

@@ -18,6 +18,9 @@
   (seed, epoch)), so a killed run continues where its last checkpoint stopped;
   ``log.csv`` is cut back to that checkpoint, so a replayed step never gets a
   second row.
+* ``--weight-ema D``: an exponential moving average of the weights is the delivered
+  model (validated, saved as ``model``); the optimiser's weights ride along as
+  ``train_model`` for --resume and are trained exactly as without the option.
 * A non-finite training loss, validation loss or weight stops the run with one
   line naming the step; the last good checkpoint stays, NaN is never saved.
 * DDP through torchrun: NCCL on GPU, gloo on CPU.
@@ -32,6 +35,7 @@ files: every input is checked before the first file is written),
 
 from __future__ import annotations
 
+import copy
 import csv
 import io
 import math
@@ -113,6 +117,11 @@ class TrainConfig:
     # the plateau rule rarely fires within a short budget, and a constant 1e-3
     # leaves the validation Dice bouncing by +-0.02 at the end.
     final_decay: float = 0.2
+    # decay of an exponential moving average of the weights (0: off). With it on, the checkpoints'
+    # ``model`` (what validation, export and --init use) is the average and ``train_model`` the
+    # optimiser's weights (what --resume continues). On the same simulation-only trainings the average
+    # scored -0.002 to +0.113 mean Dice on the real recordings (README, zero-shot).
+    weight_ema: float = 0.0
     loss: str = "dice"
     dice_smooth: float = 1.0
     epochs: int = 0  # 0: no epoch limit
@@ -174,6 +183,7 @@ class TrainConfig:
             ("loss_ema_beta", 0 <= self.loss_ema_beta < 1, "must be within [0, 1)"),
             ("plateau_window", self.plateau_window >= 1, "must be >= 1"),
             ("final_decay", 0 <= self.final_decay < 1, "must be within [0, 1)"),
+            ("weight_ema", 0 <= self.weight_ema < 1, "must be within [0, 1) (0: off), e.g. 0.995"),
             ("loss", self.loss in LOSSES, f"must be one of {', '.join(LOSSES)}"),
             ("dice_smooth", finite(self.dice_smooth) and self.dice_smooth > 0, "must be a finite number > 0"),
             ("epochs", self.epochs >= 0, "must be >= 0 (0: no limit)"),
@@ -248,6 +258,7 @@ class RunParts:
     device: torch.device
     model: UNet
     net: torch.nn.Module  # the model, or its DDP wrapper
+    ema: UNet | None  # the moving average of the model's weights (TrainConfig.weight_ema), or None
     opt: torch.optim.Optimizer
     sched: torch.optim.lr_scheduler.ReduceLROnPlateau
     scaler: torch.amp.GradScaler
@@ -256,6 +267,11 @@ class RunParts:
     val_store: FrameStore | None
     per_epoch: int  # batches per epoch and rank
     meta: dict  # what every checkpoint carries besides weights and counters
+
+    @property
+    def delivered(self) -> UNet:
+        """The network that is validated and saved as ``model``: the weight average when there is one."""
+        return self.ema if self.ema is not None else self.model
 
 
 def init_distributed(device_type: str) -> DistInfo:
@@ -419,7 +435,19 @@ class Trainer:
                 model, device_ids=[device.index] if device.type == "cuda" else None
             )
         train_ds = AugmentedFrames(train_store, augment)
-        return RunParts(device, model, net, opt, sched, scaler, use_amp, train_ds, val_store, per_epoch, meta)
+        ema = self._weight_average(model, resume_ckpt)
+        return RunParts(device, model, net, ema, opt, sched, scaler, use_amp, train_ds, val_store, per_epoch, meta)
+
+    def _weight_average(self, model: UNet, resume_ckpt: dict | None) -> UNet | None:
+        """The moving average of the weights: a copy of the starting model, or the one being resumed."""
+        if not self.cfg.weight_ema:
+            return None
+        ema = copy.deepcopy(model).eval()
+        if resume_ckpt is not None and "train_model" in resume_ckpt:
+            load_weights(ema, resume_ckpt, self.out / "last.pt")
+        for q in ema.parameters():
+            q.requires_grad_(False)
+        return ema
 
     def _device(self, device_type: str) -> torch.device:
         if device_type == "cuda":
@@ -473,7 +501,8 @@ class Trainer:
         return opt, sched, torch.amp.GradScaler("cuda", enabled=use_amp), use_amp
 
     def _restore(self, ckpt: dict, model, opt, sched, scaler) -> None:
-        load_weights(model, ckpt, self.out / "last.pt")
+        trained = {**ckpt, "model": ckpt["train_model"]} if "train_model" in ckpt else ckpt
+        load_weights(model, trained, self.out / "last.pt")
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
         if scaler is not None and ckpt.get("scaler"):
@@ -578,6 +607,8 @@ class Trainer:
         p.scaler.step(p.opt)
         p.scaler.update()
         s.step += 1
+        if p.ema is not None:
+            self._update_weight_average(p.ema, p.model, s.step)
         s.batch_in_epoch += 1
         elapsed_min = (time.perf_counter() - self._t_start) / 60
         out_of_time = 1.0 if (cfg.max_minutes and elapsed_min >= cfg.max_minutes) else 0.0
@@ -589,6 +620,17 @@ class Trainer:
             self._start_final_decay()
         self._track_loss(loss_avg)
         return bool(cfg.max_steps and s.step >= cfg.max_steps) or stop_any > 0
+
+    def _update_weight_average(self, ema: UNet, model: UNet, step: int) -> None:
+        """ema <- d * ema + (1 - d) * weights, d ramped up over the first steps (an average of a few
+        early steps, not of the initial weights)."""
+        d = min(self.cfg.weight_ema, (1 + step) / (10 + step))
+        with torch.no_grad():
+            for a, w in zip(ema.state_dict().values(), model.state_dict().values(), strict=True):
+                if a.is_floating_point():
+                    a.lerp_(w, 1 - d)
+                else:
+                    a.copy_(w)
 
     def loss(self, logits: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         return get_loss(self.cfg.loss)(logits, y, smooth=self.cfg.dice_smooth)
@@ -608,7 +650,7 @@ class Trainer:
                 x = torch.from_numpy(vs.images[k].astype(np.float32) / 255.0)[:, None].to(p.device)
                 y = torch.from_numpy(vs.masks[k].astype(np.float32))[:, None].to(p.device)
                 with torch.autocast("cuda", enabled=p.use_amp):
-                    logits = p.model(x)
+                    logits = p.delivered(x)
                 loss_sum += float(self.loss(logits, y)) * len(k)
                 pred = (torch.sigmoid(logits.float()) > self.cfg.threshold).cpu().numpy()[:, 0]
                 dice_sum += float(batch_dice(pred, vs.masks[k]).sum())
@@ -627,7 +669,8 @@ class Trainer:
         s.wall_s = time.perf_counter() - self._t_start
         train_loss = float(np.mean(self._losses_since_log)) if self._losses_since_log else float("nan")
         self._losses_since_log, self._last_val_step = [], s.step
-        bad = nonfinite_tensors(p.model.state_dict())
+        delivered = p.delivered.state_dict()
+        bad = nonfinite_tensors(p.model.state_dict()) + nonfinite_tensors(delivered)
         if bad:
             raise self._diverged(f"{len(bad)} weight tensors hold NaN or inf (first {bad[0]})")
         if not math.isfinite(val_loss) and p.val_store is not None and len(p.val_store.images):
@@ -639,8 +682,10 @@ class Trainer:
         improved = not np.isnan(val_dice) and val_dice > s.best_dice
         if improved:
             s.best_dice = val_dice
+        trained = {"train_model": clean_state_dict(p.model.state_dict())} if p.ema is not None else {}
         ckpt = {
-            "model": clean_state_dict(p.model.state_dict()),
+            "model": clean_state_dict(delivered),
+            **trained,
             "optimizer": p.opt.state_dict(),
             "scheduler": p.sched.state_dict(),
             "scaler": p.scaler.state_dict() if p.use_amp else {},
