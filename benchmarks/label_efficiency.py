@@ -301,7 +301,7 @@ def table_md(rows: list[dict]) -> str:
     ]
     for exp, unit in (("recordings", "recording"), ("frames", "frame")):
         for count in sorted({r["count"] for r in rows if r["experiment"] == exp}):
-            cell = {}
+            cell, runs = {}, 0
             for init in ("pretrained", "scratch"):
                 m = [r for r in rows if (r["experiment"], r["count"], r["init"]) == (exp, count, init)]
                 cell[init] = (
@@ -309,7 +309,7 @@ def table_md(rows: list[dict]) -> str:
                 )
                 if m and m[0]["false_positive_rate"] is not None:
                     cell[init] += f", vessel-free FP {m[0]['false_positive_rate']:.0%}"
-                runs = m[0]["runs"] if m else 0
+                runs = max(runs, m[0]["runs"] if m else 0)  # one init alone (--inits) still counts its runs
             what = f"{count} {unit}{'s' if count > 1 else ''}" + (" of one recording" if exp == "frames" else "")
             lines.append(f"| {what} | {runs} | {cell['pretrained']} | {cell['scratch']} |")
     return "\n".join(lines) + "\n"

@@ -70,6 +70,17 @@ def test_label_efficiency_runs_with_fewer_frames_than_a_batch_train_on_all_of_th
     assert le.batch_size_of(["--lr", "1e-4", "--batch-size=4"]) == 4 and le.batch_size_of([]) == 10
 
 
+def test_label_efficiency_table_counts_the_runs_of_one_init_alone():
+    """--inits pretrained: the table's runs column counts its runs (it read 0 from the missing scratch row)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import label_efficiency as le
+
+    results = [{"init": "pretrained", "experiment": "recordings", "count": 1, "id": f"rec1_{k}",
+                "dice": {"a": 0.9, "b": v}} for k, v in enumerate((0.8, 0.7))]  # fmt: skip
+    table = le.table_md(le.aggregate(results))
+    assert "| 1 recording | 2 | 0.825 ± 0.035 (0.700) | - |" in table, table
+
+
 def test_recipe_refuses_fewer_frames_than_a_batch_before_simulating(tmp_path):
     if not (ROOT / ".venv" / "bin" / "usseg-train").exists():
         pytest.skip("the recipe needs .venv (bash scripts/setup.sh)")
