@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import replace
 
 import cv2
@@ -215,18 +214,21 @@ def replace_missed(m: SegErrorModel, rate: float) -> SegErrorModel:
     return replace(m, missed=OnOff(rate, 0.0))
 
 
-def test_apply_costs_well_under_a_millisecond_at_256():
+def test_apply_at_256_perturbs_the_mask_and_keeps_the_vessel():
+    """The reference model on the loop's 256x256 grid: a mask of the frame's shape, moved off the oracle in
+    most frames, still the same vessel (its cost per frame is printed by bench_closed_loop --realism paper;
+    timings are not asserted here)."""
     sx, sy = 37.5 / 256, 40 / 256
     ref = np.zeros((256, 256), np.uint8)
     cv2.ellipse(ref, (128, 110), (round(7.5 / sx), round(7.5 / sy)), 0, 0, 360, 1, -1)
     proc = SegErrorProcess(reference_model(), np.random.default_rng(0), (sx, sy), 0.02)
-    times = []
-    for _ in range(300):
-        t0 = time.perf_counter()
-        proc.apply(ref > 0)
-        times.append(time.perf_counter() - t0)
-    print(f"apply at 256x256: median {np.median(times) * 1e6:.0f} us (loaded machine)")
-    assert np.median(times) < 1e-3
+    dice, changed = [], 0
+    for _ in range(100):
+        out = proc.apply(ref > 0)
+        assert out.shape == ref.shape and out.dtype == bool
+        changed += int(not np.array_equal(out, ref > 0))
+        dice.append(2 * np.logical_and(out, ref > 0).sum() / max(1, out.sum() + ref.sum()))
+    assert changed >= 50 and np.median(dice) > 0.8
 
 
 def test_temporal_correlation_follows_the_frame_interval():
