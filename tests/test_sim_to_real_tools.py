@@ -263,3 +263,28 @@ def test_zero_shot_ensembles_are_consecutive_groups_of_seeds():
 
     assert zs.ensembles_of([4, 5, 6, 7, 8, 9], 3) == [[4, 5, 6], [7, 8, 9]]
     assert zs.ensembles_of([0, 1, 2], 1) == []
+
+
+def test_zero_shot_scores_the_optimisers_weights_of_a_weight_ema_run(train_cli, tmp_path):
+    """--checkpoint last.pt:optimiser: last.pt's train_model as a checkpoint of its own; refused for a run
+    trained without --weight-ema (its model already is the optimiser's)."""
+    import torch
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import zero_shot as zs
+
+    from usseg.errors import UsageError
+
+    data = make_dataset(tmp_path / "d", n=24, size_hw=(32, 32), n_sweeps=4)
+    tiny = ["--data", data, "--max-steps", 2, "--preset", "tiny", "--input-size", "32x32", "--no-progress"]
+    assert train_cli([*tiny, "--out", tmp_path / "ema", "--weight-ema", "0.5"]) == 0
+    assert train_cli([*tiny, "--out", tmp_path / "plain"]) == 0
+    assert zs.checkpoint_file(tmp_path / "ema", zs.OPTIMISER) == "last_optimiser.pt"
+    last = torch.load(tmp_path / "ema" / "last.pt", weights_only=True)
+    opt = torch.load(tmp_path / "ema" / "last_optimiser.pt", weights_only=True)
+    assert "train_model" not in opt and opt["step"] == last["step"] == 2
+    assert all(torch.equal(opt["model"][k], last["train_model"][k]) for k in last["model"])
+    assert not all(torch.equal(opt["model"][k], last["model"][k]) for k in last["model"])
+    assert zs.checkpoint_file(tmp_path / "plain", "last.pt") == "last.pt"
+    with pytest.raises(UsageError, match="trained without --weight-ema"):
+        zs.checkpoint_file(tmp_path / "plain", zs.OPTIMISER)
