@@ -131,7 +131,8 @@ def checkpoint_file(run: Path, choice: str) -> str:
 def scored_row(folder: Path, tag: str, seed: int | list[int], members: list[Path] | None, a, seconds: float) -> dict:
     """Score ``folder``'s checkpoint (or the ensemble of ``members``') on the real recordings and the vessel-free
     views, and keep the row as ``folder/zero_shot{tag}.json`` (what a resumed run reads back)."""
-    (name,) = {checkpoint_file(run, a.checkpoint) for run in (members or [folder])}  # the same name in each
+    for run in members or [folder]:  # every member gets the file; its name is the same in each
+        name = checkpoint_file(run, a.checkpoint)
     dice = score(folder, a.data, a.data, None, checkpoint=name, name=f"real{tag}", members=members)
     free = vessel_free_score(folder, a.vessel_free, None, f"vessel_free{tag}") if a.vessel_free else None
     row = seed_row(seed, dice, free, seconds / 60)

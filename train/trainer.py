@@ -346,6 +346,7 @@ class Trainer:
         self._t_start = 0.0
         self._pbar: tqdm | None = None
         self._writer = None
+        self._ema_pairs: list[tuple[torch.Tensor, torch.Tensor]] = []
 
     @property
     def parts(self) -> RunParts:
@@ -436,6 +437,9 @@ class Trainer:
             )
         train_ds = AugmentedFrames(train_store, augment)
         ema = self._weight_average(model, resume_ckpt)
+        # (average, weight) tensor pairs, made once: state_dict tensors share the modules' storage
+        if ema is not None:
+            self._ema_pairs = list(zip(ema.state_dict().values(), model.state_dict().values(), strict=True))
         return RunParts(device, model, net, ema, opt, sched, scaler, use_amp, train_ds, val_store, per_epoch, meta)
 
     def _weight_average(self, model: UNet, resume_ckpt: dict | None) -> UNet | None:
@@ -608,7 +612,7 @@ class Trainer:
         p.scaler.update()
         s.step += 1
         if p.ema is not None:
-            self._update_weight_average(p.ema, p.model, s.step)
+            self._update_weight_average(s.step)
         s.batch_in_epoch += 1
         elapsed_min = (time.perf_counter() - self._t_start) / 60
         out_of_time = 1.0 if (cfg.max_minutes and elapsed_min >= cfg.max_minutes) else 0.0
@@ -621,12 +625,12 @@ class Trainer:
         self._track_loss(loss_avg)
         return bool(cfg.max_steps and s.step >= cfg.max_steps) or stop_any > 0
 
-    def _update_weight_average(self, ema: UNet, model: UNet, step: int) -> None:
+    def _update_weight_average(self, step: int) -> None:
         """ema <- d * ema + (1 - d) * weights, d ramped up over the first steps (an average of a few
         early steps, not of the initial weights)."""
         d = min(self.cfg.weight_ema, (1 + step) / (10 + step))
         with torch.no_grad():
-            for a, w in zip(ema.state_dict().values(), model.state_dict().values(), strict=True):
+            for a, w in self._ema_pairs:
                 if a.is_floating_point():
                     a.lerp_(w, 1 - d)
                 else:
@@ -670,7 +674,7 @@ class Trainer:
         train_loss = float(np.mean(self._losses_since_log)) if self._losses_since_log else float("nan")
         self._losses_since_log, self._last_val_step = [], s.step
         delivered = p.delivered.state_dict()
-        bad = nonfinite_tensors(p.model.state_dict()) + nonfinite_tensors(delivered)
+        bad = nonfinite_tensors(delivered) + (nonfinite_tensors(p.model.state_dict()) if p.ema is not None else [])
         if bad:
             raise self._diverged(f"{len(bad)} weight tensors hold NaN or inf (first {bad[0]})")
         if not math.isfinite(val_loss) and p.val_store is not None and len(p.val_store.images):
