@@ -1,4 +1,4 @@
-"""Segmentation latency: ONNX real-time preset vs ONNX paper preset vs PyTorch eager, one process.
+"""Segmentation latency: ONNX real-time and fast presets vs ONNX paper preset vs PyTorch eager, one process.
 
     python benchmarks/bench_segmentation.py [--frames 200] [--paper-frames 20] [--threads 2] [--json OUT]
     python benchmarks/bench_segmentation.py --sweep          # the measurement that chose the real-time preset
@@ -10,6 +10,7 @@ Rows:
   onnx realtime (wrapper)   SegmentationModel.segment on a uint8 frame: resize, normalise, run,
                             sigmoid, resize back, threshold, blob selection, contour
   torch eager realtime      model(x) under torch.no_grad()
+  onnx fast / torch fast    a base-8 real-time network on the 4x pooled frame (the closed loop's preset)
   onnx paper / torch paper  the 31 M-parameter classic U-Net (fewer frames: it is ~100x slower on CPU)
 Weights are random unless --checkpoint-realtime is given: latency does not depend on them.
 """
@@ -108,7 +109,7 @@ def main(argv=None) -> int:
         tmp = Path(td)
         if args.sweep:
             for base in (4, 8, 12, 16):
-                for stride in (1, 2):
+                for stride in (1, 2, 4):
                     cfg = UNetConfig(base_channels=base, depth=4, groups=4, max_channels=256, input_stride=stride)
                     path, model = make_onnx(cfg, tmp, f"b{base}s{stride}")
                     sm = SegmentationModel(path, threads=args.threads, device="cpu", spin=True)
@@ -131,11 +132,13 @@ def main(argv=None) -> int:
             rt_cfg, paper_cfg = preset_config("realtime"), preset_config("paper")
             rt_path, rt_model = make_onnx(rt_cfg, tmp, "realtime", checkpoint=args.checkpoint_realtime)
             bench_model("realtime", rt_path, rt_model, args.threads, args.frames, rows, wrapper=True)
+            fast_path, fast_model = make_onnx(preset_config("fast"), tmp, "fast")
+            bench_model("fast", fast_path, fast_model, args.threads, args.frames, rows, wrapper=True)
             pp_path, pp_model = make_onnx(paper_cfg, tmp, "paper")
             bench_model("paper", pp_path, pp_model, args.threads, args.paper_frames, rows)
             info = {
                 n: {"params": count_parameters(m), "gflops": count_flops(m) / 1e9}
-                for n, m in (("realtime", rt_model), ("paper", pp_model))
+                for n, m in (("realtime", rt_model), ("fast", fast_model), ("paper", pp_model))
             }
             print(f"batch 1, 256x256, {args.threads} threads, cpu_count {os.cpu_count()}")
             for n, v in info.items():

@@ -30,6 +30,23 @@ def test_realtime_is_much_cheaper():
     assert count_flops(rt, (64, 64)) * 50 < count_flops(paper, (64, 64))
 
 
+def test_fast_is_the_realtime_network_on_the_4x_pooled_frame():
+    """The loop's fast preset: the layers of a base-8 realtime net, run on a 4x average-pooled frame, logits
+    up-sampled back to the frame's size; a quarter of realtime's multiply-adds."""
+    rt, fast = UNet(preset_config("realtime", base_channels=8)).eval(), UNet(preset_config("fast")).eval()
+    fast.load_state_dict(rt.state_dict())
+    x = torch.rand(2, 1, 128, 128)
+    with torch.no_grad():
+        y = fast(x)
+        z = nn.functional.interpolate(
+            rt._forward(nn.functional.avg_pool2d(x, 4)), scale_factor=4.0, mode="bilinear", align_corners=False
+        )
+    assert y.shape == x.shape
+    assert torch.allclose(y, z, atol=1e-6)
+    assert count_flops(fast, (256, 256)) * 3.5 < count_flops(rt, (256, 256))
+    assert fast.size_divisor == 64
+
+
 def test_overrides_and_errors():
     assert preset_config("realtime", base_channels=16).base_channels == 16
     with pytest.raises(ModelConfigError, match="unknown preset"):

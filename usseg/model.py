@@ -39,8 +39,8 @@ class UNetConfig:
     channel_multiplier: float = 2.0  # channels grow by this factor per level
     max_channels: int = 1024
     upsample: str = "transpose"  # "transpose" (classic U-Net) or "bilinear"
-    # 2: run the U-Net on a 2x average-pooled frame and up-sample the logits
-    # bilinearly; ~4x fewer FLOPs at full resolution (real-time preset).
+    # 2 or 4: run the U-Net on a 2x (4x) average-pooled frame and up-sample the
+    # logits bilinearly; ~4x (16x) fewer FLOPs than at full resolution.
     input_stride: int = 1
 
     def channels(self) -> list[int]:
@@ -54,8 +54,8 @@ class UNetConfig:
             raise ModelConfigError(f"depth {self.depth}: must be 1..6")
         if self.base_channels < 2:
             raise ModelConfigError(f"base_channels {self.base_channels}: must be >= 2")
-        if self.input_stride not in (1, 2):
-            raise ModelConfigError(f"input_stride {self.input_stride}: must be 1 or 2")
+        if self.input_stride not in (1, 2, 4):
+            raise ModelConfigError(f"input_stride {self.input_stride}: must be 1, 2 or 4")
         if self.upsample not in ("transpose", "bilinear"):
             raise ModelConfigError(f"upsample {self.upsample!r}: expected 'transpose' or 'bilinear'")
         for c in self.channels():
@@ -84,6 +84,12 @@ class UNetConfig:
 PRESETS: dict[str, UNetConfig] = {
     "paper": UNetConfig(base_channels=64, depth=4, groups=8),
     "realtime": UNetConfig(base_channels=12, depth=4, groups=4, max_channels=256, input_stride=2),
+    # "fast": for the closed loop (issue 10), a base-8 U-Net on the 4x pooled frame (64x64 for 256x256 frames):
+    # 0.09 GFLOPs. On the demo's data and 4-minute budget it trained 2066 steps to the realtime preset's 440 and
+    # scored Dice 0.986 on vessel frames against 0.984; in one bench_closed_loop run its loop took 1.21x the
+    # oracle's time per frame, the realtime preset's 2.21x. Not measured on real recordings (0.6 mm per
+    # pooled pixel for a 40 mm depth): the real-data recipe keeps "realtime".
+    "fast": UNetConfig(base_channels=8, depth=4, groups=4, max_channels=256, input_stride=4),
     "tiny": UNetConfig(base_channels=4, depth=3, groups=2, min_channels_per_group=2),  # tests only
 }
 
@@ -158,9 +164,13 @@ class UNet(nn.Module):
         return 2**self.cfg.depth * self.cfg.input_stride
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.cfg.input_stride == 2:
+        s = self.cfg.input_stride
+        if s > 1:
             return nn.functional.interpolate(
-                self._forward(nn.functional.avg_pool2d(x, 2)), scale_factor=2.0, mode="bilinear", align_corners=False
+                self._forward(nn.functional.avg_pool2d(x, s)),
+                scale_factor=float(s),
+                mode="bilinear",
+                align_corners=False,
             )
         return self._forward(x)
 
