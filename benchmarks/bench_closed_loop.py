@@ -1,19 +1,25 @@
 """Per-frame cost of the centreline optimiser and of the whole closed loop.
 
     python benchmarks/bench_closed_loop.py [--model M.onnx] [--robot mujoco|kinematic] [--length-mm 60]
-        [--realism paper] [--estimator usseg] [--spin off|on|both]
+        [--realism paper [--rounds 2]] [--estimator usseg] [--spin off|on|both]
+    python benchmarks/bench_closed_loop.py --model A.onnx --model B.onnx [--rounds 2]
 
 Prints median and p95 ms of: the Eq. 6 solve on a full ring buffer (tick-tock
 SLSQP, analytic gradients) and, from one real sweep, render / segment / fit /
 control and their sum per image frame (the paper's loop: 32 ms; the goal:
 <= 20 ms, i.e. 50 fps, so a sweep simulates at least in real time).
 
-With ``--realism`` a second sweep runs the same world through the profile's
-error sources (compute time not simulated, so both process every frame) and
-the per-part difference is what the realism costs per frame. ``--spin both``
+With ``--realism`` the same world also runs through the profile's error
+sources (compute time not simulated, so both process every frame), the two
+worlds alternately, ``--rounds`` sweeps each; the per-part difference of the
+pooled medians is what the realism costs per frame. ``--spin both``
 times the model's sweep with onnxruntime's idle worker threads blocking (off,
 as ``usseg-eval`` runs) and spinning (on), alternately, twice each, in one
-process. Timings are wall-clock on whatever machine runs it: say whether it
+process. Several ``--model`` compare them side by side with the oracle in
+one process: the same sweep for each segmenter in turn, ``--rounds`` times,
+so that a machine whose speed drifts slows every row alike; the summary gives
+each one's per-part medians, its frame rate and its loop time over the
+oracle's. Timings are wall-clock on whatever machine runs it: say whether it
 was loaded.
 """
 
@@ -54,7 +60,15 @@ def bench_optimiser(n_runs: int = 300, seed: int = 0) -> np.ndarray:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default=None, help="ONNX model for the segment step (default: oracle masks)")
+    ap.add_argument(
+        "--model",
+        action="append",
+        default=[],
+        help="ONNX model for the segment step (default: oracle masks); repeat to compare models with the oracle",
+    )
+    ap.add_argument(
+        "--rounds", type=int, default=2, help="with several --model or --realism: interleaved sweeps per row"
+    )
     ap.add_argument("--robot", default="mujoco", choices=("mujoco", "kinematic"))
     ap.add_argument("--length-mm", type=float, default=60.0)
     ap.add_argument(
@@ -67,6 +81,10 @@ def main() -> None:
     ap.add_argument("--estimator", default="usseg", help="paper or usseg")
     ap.add_argument("--spin", choices=("off", "on", "both"), default="off", help="onnxruntime worker spinning")
     args = ap.parse_args()
+    if len(args.model) > 1 and (args.realism or args.spin != "off"):
+        ap.error("--realism and --spin time one --model; give one, or leave them out to compare several")
+    if args.rounds < 1:
+        ap.error(f"--rounds {args.rounds}: must be >= 1")
 
     opt = bench_optimiser()
     print(
@@ -82,32 +100,75 @@ def main() -> None:
     from usseg.eval.segmenters import ModelSegmenter
 
     threads = args.threads or min(os.cpu_count() or 1, 4)
-    seg = ModelSegmenter(args.model, threads=threads, spin=args.spin == "on") if args.model else None
     centerline, planner = estimator_params(args.estimator)
+    if len(args.model) > 1:
+        spec = SweepSpec(
+            robot=args.robot, initial_error_deg=30.0, length_mm=args.length_mm, centerline=centerline, planner=planner
+        )
+        compare_segmenters(spec, args.model, threads, args.rounds)
+        return
+    model = args.model[0] if args.model else None
+    seg = ModelSegmenter(model, threads=threads, spin=args.spin == "on") if model else None
     spec = SweepSpec(
         robot=args.robot,
-        segmenter=args.model or "oracle",
+        segmenter=model or "oracle",
         initial_error_deg=30.0,
         length_mm=args.length_mm,
         centerline=centerline,
         planner=planner,
     )
     run_sweep(SweepSpec(robot=args.robot, length_mm=5.0), segmenter=seg)  # warm-up (numba, onnxruntime)
-    if args.model and args.spin == "both":
-        spinning = ModelSegmenter(args.model, threads=threads, spin=True)
+    if model and args.spin == "both":
+        spinning = ModelSegmenter(model, threads=threads, spin=True)
         run_sweep(SweepSpec(robot=args.robot, length_mm=5.0), segmenter=spinning)
         for _ in range(2):
             for label, s in (("spin off", seg), ("spin on", spinning)):
                 time_sweep(spec, s, f"ideal, {label}")
         return
-    base = time_sweep(spec, seg, "ideal")
-    if args.realism:
-        r = replace(profile(args.realism), compute="none")
-        real = time_sweep(replace(spec, realism=r, normal_source="contacts"), seg, args.realism)
-        print(f"realism {args.realism} costs per frame (median, this sweep minus the ideal one):")
-        for k in ("render", "segment", "fit", "control", "total"):
-            d = np.median(real.timing_ms[k]) - np.median(base.timing_ms[k])
-            print(f"  {k:8s} {d:+6.2f} ms")
+    if not args.realism:
+        time_sweep(spec, seg, "ideal")
+        return
+    r = replace(profile(args.realism), compute="none")
+    worlds = {"ideal": spec, args.realism: replace(spec, realism=r, normal_source="contacts")}
+    timings: dict[str, dict[str, list]] = {w: {k: [] for k in PARTS} for w in worlds}
+    for k in range(args.rounds):  # interleaved, so that a drifting machine slows both worlds alike
+        for w, s in worlds.items():
+            res = time_sweep(s, seg, f"{w}, round {k + 1}")
+            for part in PARTS:
+                timings[w][part].extend(res.timing_ms.get(part, []))
+    print(f"realism {args.realism} costs per frame (median over {args.rounds} sweeps each, minus the ideal world's):")
+    for part in PARTS:
+        d = np.median(timings[args.realism][part]) - np.median(timings["ideal"][part])
+        print(f"  {part:8s} {d:+6.2f} ms")
+
+
+PARTS = ("render", "segment", "fit", "control", "total")
+
+
+def compare_segmenters(spec, models: list[str], threads: int, rounds: int) -> None:
+    """The same sweep with the oracle and each model in turn, ``rounds`` times; one summary table."""
+    from usseg.eval.scan_loop import run_sweep
+    from usseg.eval.segmenters import ModelSegmenter
+
+    segmenters = {"oracle": None} | {m: ModelSegmenter(m, threads=threads) for m in models}
+    for name, seg in segmenters.items():
+        run_sweep(replace(spec, segmenter=name, length_mm=5.0), segmenter=seg)  # warm-up (numba, onnxruntime)
+    timings: dict[str, dict[str, list]] = {name: {k: [] for k in PARTS} for name in segmenters}
+    for k in range(rounds):
+        for name, seg in segmenters.items():
+            r = time_sweep(replace(spec, segmenter=name), seg, f"round {k + 1}")
+            for part in PARTS:
+                timings[name][part].extend(r.timing_ms.get(part, []))
+    oracle_ms = float(np.median(timings["oracle"]["total"]))
+    print(f"\nmedian ms per frame over {rounds} interleaved sweeps each ({spec.length_mm:.0f} mm, {threads} threads)")
+    print(f"{'segmenter':48s} " + " ".join(f"{p:>8s}" for p in PARTS) + " p95 total      fps  loop/oracle")
+    for name, t in timings.items():
+        med = {p: float(np.median(t[p])) if t[p] else float("nan") for p in PARTS}
+        print(
+            f"{name[-48:]:48s} "
+            + " ".join(f"{med[p]:8.2f}" for p in PARTS)
+            + f" {np.percentile(t['total'], 95):9.2f} {1000.0 / med['total']:8.0f} {med['total'] / oracle_ms:12.2f}"
+        )
 
 
 def time_sweep(spec, seg, label: str):
@@ -120,7 +181,7 @@ def time_sweep(spec, seg, label: str):
         f"sweep ({label}): {r.status} {r.stop_reason} | robot {spec.robot} | segment {spec.segmenter} | "
         f"{r.duration_s:.1f} s simulated in {wall:.1f} s wall ({r.duration_s / wall:.2f}x real time)"
     )
-    for k in ("render", "segment", "fit", "control", "total"):
+    for k in PARTS:
         v = r.timing_ms.get(k, np.zeros(0))
         if len(v):
             print(f"  {k:8s} median {np.median(v):6.2f} ms   p95 {np.percentile(v, 95):6.2f} ms")
