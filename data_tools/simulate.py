@@ -13,7 +13,7 @@ import json
 import math
 import multiprocessing as mp
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -75,6 +75,9 @@ class SimConfig:
     appearance: str = "none"  # none (as rendered) | scanner (usseg.appearance: a random scanner look per frame)
     lateral_mm: float = 6.0  # the probe's lateral offset from the target: a smooth walk within +-lateral_mm
     wall_contrast: str = "gel"  # gel: vessel walls 1-3x the gel's echogenicity | tissue: 0.5-3x their own region's
+    # the lumen's clutter amplitude in dB of the gel, drawn per scene (None: TissueParams' -44 dB, a clean lumen);
+    # real lumens show haze from reverberation, side lobes and slow flow that a black lumen never teaches
+    lumen_echo_db: tuple | None = None
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -132,6 +135,11 @@ def check_config(cfg: SimConfig) -> None:
         raise UsageError("--tilt-deg must be within 0..80 degrees")
     if min(cfg.force_n) < 0 or max(cfg.force_n) > 25:
         raise UsageError("--force-n must be within 0..25 N (the robot's safety limit)")
+    if cfg.lumen_echo_db is not None and not -80.0 <= cfg.lumen_echo_db[0] <= cfg.lumen_echo_db[1] <= -6.0:
+        raise UsageError(
+            f"--lumen-echo-db {cfg.lumen_echo_db[0]:g}:{cfg.lumen_echo_db[1]:g}: must lie within -80..-6 dB of the gel "
+            "(a lumen as bright as the tissue around it is no lumen)"
+        )
 
 
 def _draw_target_axis(
@@ -228,6 +236,9 @@ def plan_sweep(cfg: SimConfig, sweep: int) -> tuple[Phantom, AcquisitionSettings
         density_variation=rng.uniform(0.3, 0.6) if anatomy else rng.uniform(0.1, 0.35),
         contact_stiffness_n_per_mm=rng.uniform(2.0, 4.0),
     )
+    if cfg.lumen_echo_db is not None:  # own stream: the default scenes stay as they were
+        db = _u(np.random.default_rng([cfg.seed, sweep, 31]), cfg.lumen_echo_db)
+        tissue = replace(tissue, lumen_echogenicity=float(10.0 ** (db / 20.0)))
     if cfg.surface == "cylinder" or (cfg.surface == "mixed" and rng.uniform() < 0.25):
         # the neck is flatter than an arm: no uncoupled probe edges
         surface = CylinderSurface(radius_mm=float(rng.uniform(80.0, 150.0) if neck else rng.uniform(35.0, 60.0)))
@@ -533,6 +544,13 @@ def add_parser(sub) -> None:
         help="scenes with tissue layers: vessel walls 1-3x as echogenic as the gel (gel: a bright ring in dark "
         "muscle) or 0.5-3x the tissue around them (tissue: ringless vessels in dark muscle, as in vivo)",
     )
+    p.add_argument(
+        "--lumen-echo-db",
+        type=lambda s: parse_range(s, "lumen-echo-db"),
+        default=None,
+        help="the lumen's clutter in dB of the gel, LO:HI drawn per scene (default -44 dB: a clean, black lumen; "
+        "e.g. --lumen-echo-db=-44:-26 adds the haze of real lumens)",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd)
 
@@ -567,6 +585,7 @@ def _cmd(a) -> int:
         appearance=a.appearance,
         wall_contrast=a.wall_contrast,
         lateral_mm=a.lateral_mm,
+        lumen_echo_db=a.lumen_echo_db,
     )
     m = run(cfg, a.out, workers=a.workers, shard=a.shard, progress=not a.quiet)
     if m is not None:

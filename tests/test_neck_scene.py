@@ -116,3 +116,40 @@ def test_lateral_mm_out_of_range_is_refused(tmp_path, data_cli, capsys):
     assert data_cli(["simulate", "--n", "2", "--lateral-mm", "25", "--out", tmp_path / "x", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--lateral-mm 25" in err[0] and not (tmp_path / "x").exists()
+
+
+def test_lumen_echo_changes_only_the_lumen_and_shows_in_the_image(tmp_path, data_cli):
+    from dataclasses import replace
+
+    clean = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
+    hazy = replace(clean, lumen_echo_db=(-40.0, -26.0))
+    drawn = []
+    for k in range(10):
+        a, sa, pa, _ = plan_sweep(clean, k)
+        b, sb, pb, _ = plan_sweep(hazy, k)
+        assert sa == sb and repr(pa) == repr(pb) and a.vessels == b.vessels and a.layers == b.layers
+        assert repr(replace(b.tissue, lumen_echogenicity=a.tissue.lumen_echogenicity)) == repr(a.tissue)
+        assert a.tissue.lumen_echogenicity == 0.006  # the default lumen is untouched
+        drawn.append(20 * np.log10(b.tissue.lumen_echogenicity))
+    assert min(drawn) >= -40.0 - 1e-9 and max(drawn) <= -26.0 + 1e-9 and np.ptp(drawn) > 3.0
+
+    def lumen_grey(extra):  # mean grey inside the lumen over the frames with a vessel
+        out = tmp_path / ("x" + "".join(extra))
+        args = ["simulate", "--n", "4", "--frames-per-sweep", "2", "--scene", "neck", "--no-vessel-rate", "0"]
+        assert data_cli([*args, *extra, "--quiet", "--out", out]) == 0
+        vals = []
+        for r in json.loads((out / "dataset.json").read_text())["frames"]:
+            img = cv2.imread(str(out / "images" / f"{r['name']}.png"), cv2.IMREAD_GRAYSCALE)
+            mask = cv2.imread(str(out / "masks" / f"{r['name']}.png"), cv2.IMREAD_GRAYSCALE) > 0
+            if mask.sum() > 50:
+                vals.append(img[cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0].mean())
+        return float(np.mean(vals))
+
+    assert lumen_grey(["--lumen-echo-db=-20:-20"]) > lumen_grey([]) + 5.0
+
+
+def test_lumen_echo_out_of_range_is_one_line(tmp_path, data_cli, capsys):
+    rc = data_cli(["simulate", "--n", "2", "--lumen-echo-db=-10:-3", "--quiet", "--out", tmp_path / "a"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--lumen-echo-db" in err[0]
+    assert not (tmp_path / "a").exists() or not any((tmp_path / "a").iterdir())
