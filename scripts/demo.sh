@@ -14,9 +14,9 @@ WORKERS=${DEMO_WORKERS:-2}
 mkdir -p "$OUT"
 echo "== 1/4 simulate $FRAMES phantom frames (radii 4 and 7.5 mm, the paper's acquisition ranges)"
 usseg-data simulate --out "$OUT/data" --n "$FRAMES" --seed 0 --workers "$WORKERS"
-echo "== 2/4 train the real-time U-Net for $TRAIN_MIN min"
+echo "== 2/4 train the fast U-Net (the closed loop's preset) for $TRAIN_MIN min"
 if [ -f "$OUT/run/last.pt" ]; then RESUME=--resume; else RESUME=; fi
-usseg-train --data "$OUT/data" --out "$OUT/run" --preset realtime --max-minutes "$TRAIN_MIN" --seed 0 $RESUME
+usseg-train --data "$OUT/data" --out "$OUT/run" --preset fast --max-minutes "$TRAIN_MIN" --seed 0 $RESUME
 echo "== 3/4 export to ONNX (self-verified against PyTorch)"
 usseg-export onnx --checkpoint "$OUT/run/best.pt" --out "$OUT/model.onnx" --verify-data "$OUT/data"
 echo "== 4/4 closed-loop phantom scans with the model in the loop"
