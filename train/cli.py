@@ -1,6 +1,6 @@
 """``usseg-train``: train the GroupNorm U-Net on one or more usseg dataset folders.
 
-    usseg-train --data DIR [--data DIR2 ...] --out RUN [--preset realtime|paper] [--max-steps N]
+    usseg-train --data DIR [--data DIR2 ...] --out RUN [--preset realtime|fast|paper] [--max-steps N]
                 [--epochs N] [--max-minutes M] [--init CKPT] [--resume] [--seed S]
 
 Writes RUN/best.pt, RUN/last.pt, RUN/config.json, RUN/split.json, RUN/log.csv,
