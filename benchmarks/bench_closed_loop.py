@@ -1,8 +1,8 @@
 """Per-frame cost of the centreline optimiser and of the whole closed loop.
 
     python benchmarks/bench_closed_loop.py [--model M.onnx] [--robot mujoco|kinematic] [--length-mm 60]
-        [--realism paper [--rounds 2]] [--estimator usseg] [--spin off|on|both]
-    python benchmarks/bench_closed_loop.py --model A.onnx --model B.onnx [--rounds 2]
+        [--realism paper [--rounds 6]] [--estimator usseg] [--spin off|on|both]
+    python benchmarks/bench_closed_loop.py --model A.onnx --model B.onnx [--rounds 6]
 
 Prints median and p95 ms of: the Eq. 6 solve on a full ring buffer (tick-tock
 SLSQP, analytic gradients) and, from one real sweep, render / segment / fit /
@@ -67,7 +67,7 @@ def main() -> None:
         help="ONNX model for the segment step (default: oracle masks); repeat to compare models with the oracle",
     )
     ap.add_argument(
-        "--rounds", type=int, default=2, help="with several --model or --realism: interleaved sweeps per row"
+        "--rounds", type=int, default=6, help="with several --model or --realism: interleaved sweeps per row"
     )
     ap.add_argument("--robot", default="mujoco", choices=("mujoco", "kinematic"))
     ap.add_argument("--length-mm", type=float, default=60.0)
