@@ -129,13 +129,8 @@ def main() -> None:
         time_sweep(spec, seg, "ideal")
         return
     r = replace(profile(args.realism), compute="none")
-    worlds = {"ideal": spec, args.realism: replace(spec, realism=r, normal_source="contacts")}
-    timings: dict[str, dict[str, list]] = {w: {k: [] for k in PARTS} for w in worlds}
-    for k in range(args.rounds):  # interleaved, so that a drifting machine slows both worlds alike
-        for w, s in worlds.items():
-            res = time_sweep(s, seg, f"{w}, round {k + 1}")
-            for part in PARTS:
-                timings[w][part].extend(res.timing_ms.get(part, []))
+    worlds = {"ideal": (spec, seg), args.realism: (replace(spec, realism=r, normal_source="contacts"), seg)}
+    timings = interleaved_timings(worlds, args.rounds)
     print(f"realism {args.realism} costs per frame (median over {args.rounds} sweeps each, minus the ideal world's):")
     for part in PARTS:
         d = np.median(timings[args.realism][part]) - np.median(timings["ideal"][part])
@@ -143,6 +138,18 @@ def main() -> None:
 
 
 PARTS = ("render", "segment", "fit", "control", "total")
+
+
+def interleaved_timings(rows: dict, rounds: int) -> dict[str, dict[str, list]]:
+    """Per-frame ms of each row's (spec, segmenter) sweep, the rows in turn ``rounds`` times, pooled per part:
+    a machine whose speed drifts slows every row alike."""
+    timings: dict[str, dict[str, list]] = {name: {part: [] for part in PARTS} for name in rows}
+    for k in range(rounds):
+        for name, (spec, seg) in rows.items():
+            r = time_sweep(spec, seg, f"{name}, round {k + 1}")
+            for part in PARTS:
+                timings[name][part].extend(r.timing_ms.get(part, []))
+    return timings
 
 
 def compare_segmenters(spec, models: list[str], threads: int, rounds: int) -> None:
@@ -153,12 +160,7 @@ def compare_segmenters(spec, models: list[str], threads: int, rounds: int) -> No
     segmenters = {"oracle": None} | {m: ModelSegmenter(m, threads=threads) for m in models}
     for name, seg in segmenters.items():
         run_sweep(replace(spec, segmenter=name, length_mm=5.0), segmenter=seg)  # warm-up (numba, onnxruntime)
-    timings: dict[str, dict[str, list]] = {name: {k: [] for k in PARTS} for name in segmenters}
-    for k in range(rounds):
-        for name, seg in segmenters.items():
-            r = time_sweep(replace(spec, segmenter=name), seg, f"round {k + 1}")
-            for part in PARTS:
-                timings[name][part].extend(r.timing_ms.get(part, []))
+    timings = interleaved_timings({n: (replace(spec, segmenter=n), seg) for n, seg in segmenters.items()}, rounds)
     oracle_ms = float(np.median(timings["oracle"]["total"]))
     print(f"\nmedian ms per frame over {rounds} interleaved sweeps each ({spec.length_mm:.0f} mm, {threads} threads)")
     print(f"{'segmenter':48s} " + " ".join(f"{p:>8s}" for p in PARTS) + " p95 total      fps  loop/oracle")
