@@ -31,6 +31,8 @@ from dataclasses import replace
 
 import numpy as np
 
+PARTS = ("render", "segment", "fit", "control", "total")  # per-frame timings of a sweep, as run_sweep reports them
+
 
 def bench_optimiser(n_runs: int = 300, seed: int = 0) -> np.ndarray:
     from usseg.eval.centerline import CenterlineParams, cylinder_slices, fit_centerline
@@ -101,29 +103,20 @@ def main() -> None:
 
     threads = args.threads or min(os.cpu_count() or 1, 4)
     centerline, planner = estimator_params(args.estimator)
+    spec = SweepSpec(
+        robot=args.robot, initial_error_deg=30.0, length_mm=args.length_mm, centerline=centerline, planner=planner
+    )
     if len(args.model) > 1:
-        spec = SweepSpec(
-            robot=args.robot, initial_error_deg=30.0, length_mm=args.length_mm, centerline=centerline, planner=planner
-        )
         compare_segmenters(spec, args.model, threads, args.rounds)
         return
     model = args.model[0] if args.model else None
     seg = ModelSegmenter(model, threads=threads, spin=args.spin == "on") if model else None
-    spec = SweepSpec(
-        robot=args.robot,
-        segmenter=model or "oracle",
-        initial_error_deg=30.0,
-        length_mm=args.length_mm,
-        centerline=centerline,
-        planner=planner,
-    )
+    spec = replace(spec, segmenter=model or "oracle")
     run_sweep(SweepSpec(robot=args.robot, length_mm=5.0), segmenter=seg)  # warm-up (numba, onnxruntime)
     if model and args.spin == "both":
         spinning = ModelSegmenter(model, threads=threads, spin=True)
         run_sweep(SweepSpec(robot=args.robot, length_mm=5.0), segmenter=spinning)
-        for _ in range(2):
-            for label, s in (("spin off", seg), ("spin on", spinning)):
-                time_sweep(spec, s, f"ideal, {label}")
+        interleaved_timings({"ideal, spin off": (spec, seg), "ideal, spin on": (spec, spinning)}, rounds=2)
         return
     if not args.realism:
         time_sweep(spec, seg, "ideal")
@@ -135,9 +128,6 @@ def main() -> None:
     for part in PARTS:
         d = np.median(timings[args.realism][part]) - np.median(timings["ideal"][part])
         print(f"  {part:8s} {d:+6.2f} ms")
-
-
-PARTS = ("render", "segment", "fit", "control", "total")
 
 
 def interleaved_timings(rows: dict, rounds: int) -> dict[str, dict[str, list]]:

@@ -2,6 +2,7 @@
 --scene neck --appearance scanner."""
 
 import json
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -119,8 +120,6 @@ def test_lateral_mm_out_of_range_is_refused(tmp_path, data_cli, capsys):
 
 
 def test_lumen_echo_changes_only_the_lumen_and_shows_in_the_image(tmp_path, data_cli):
-    from dataclasses import replace
-
     clean = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
     hazy = replace(clean, lumen_echo_db=(-40.0, -26.0))
     drawn = []

@@ -86,9 +86,10 @@ PRESETS: dict[str, UNetConfig] = {
     "realtime": UNetConfig(base_channels=12, depth=4, groups=4, max_channels=256, input_stride=2),
     # "fast": for the closed loop (issue 10), a base-8 U-Net on the 4x pooled frame (64x64 for 256x256 frames):
     # 0.09 GFLOPs. On the demo's data and 4-minute budget it trained 2066 steps to the realtime preset's 440 and
-    # scored Dice 0.986 on vessel frames against 0.984; in one bench_closed_loop run its loop took 1.21x the
-    # oracle's time per frame, the realtime preset's 2.21x. Not measured on real recordings (0.6 mm per
-    # pooled pixel for a 40 mm depth): the real-data recipe keeps "realtime".
+    # scored Dice 0.986 on vessel frames against 0.984; in bench_closed_loop its loop took 1.21-1.52x the
+    # oracle's time per frame, the realtime preset's 2.21-3.05x (README: 129-163 fps on a quiet 2-core CPU).
+    # Not measured on real recordings (0.6 mm per pooled pixel for a 40 mm depth): the real-data recipe keeps
+    # "realtime".
     "fast": UNetConfig(base_channels=8, depth=4, groups=4, max_channels=256, input_stride=4),
     "tiny": UNetConfig(base_channels=4, depth=3, groups=2, min_channels_per_group=2),  # tests only
 }
