@@ -78,6 +78,9 @@ class SimConfig:
     # the lumen's clutter amplitude in dB of the gel, drawn per scene (None: TissueParams' -44 dB, a clean lumen);
     # real lumens show haze from reverberation, side lobes and slow flow that a black lumen never teaches
     lumen_echo_db: tuple | None = None
+    # first reverberation between the probe face and the tissue, dB below the direct echo, drawn per scene (None:
+    # none): real lumens hold copies of the fascia above them, strongest under bright superficial lines
+    reverberation_db: tuple | None = None
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -135,6 +138,12 @@ def check_config(cfg: SimConfig) -> None:
         raise UsageError("--tilt-deg must be within 0..80 degrees")
     if min(cfg.force_n) < 0 or max(cfg.force_n) > 25:
         raise UsageError("--force-n must be within 0..25 N (the robot's safety limit)")
+    if cfg.reverberation_db is not None and not -60.0 <= cfg.reverberation_db[0] <= cfg.reverberation_db[1] <= -10.0:
+        lo, hi = cfg.reverberation_db
+        raise UsageError(
+            f"--reverberation-db {lo:g}:{hi:g}: must lie within -60..-10 dB of the direct echo "
+            "(a probe face and skin reflect a few percent of the power at most)"
+        )
     if cfg.lumen_echo_db is not None and not -80.0 <= cfg.lumen_echo_db[0] <= cfg.lumen_echo_db[1] <= -6.0:
         raise UsageError(
             f"--lumen-echo-db {cfg.lumen_echo_db[0]:g}:{cfg.lumen_echo_db[1]:g}: must lie within -80..-6 dB of the gel "
@@ -239,6 +248,10 @@ def plan_sweep(cfg: SimConfig, sweep: int) -> tuple[Phantom, AcquisitionSettings
     if cfg.lumen_echo_db is not None:  # own stream: the default scenes stay as they were
         db = _u(np.random.default_rng([cfg.seed, sweep, 31]), cfg.lumen_echo_db)
         tissue = replace(tissue, lumen_echogenicity=float(10.0 ** (db / 20.0)))
+    if cfg.reverberation_db is not None:  # own stream
+        tissue = replace(
+            tissue, reverberation_db=_u(np.random.default_rng([cfg.seed, sweep, 41]), cfg.reverberation_db)
+        )
     if cfg.surface == "cylinder" or (cfg.surface == "mixed" and rng.uniform() < 0.25):
         # the neck is flatter than an arm: no uncoupled probe edges
         surface = CylinderSurface(radius_mm=float(rng.uniform(80.0, 150.0) if neck else rng.uniform(35.0, 60.0)))
@@ -551,6 +564,13 @@ def add_parser(sub) -> None:
         help="the lumen's clutter in dB of the gel, LO:HI drawn per scene (default -44 dB: a clean, black lumen; "
         "e.g. --lumen-echo-db=-44:-26 adds the haze of real lumens)",
     )
+    p.add_argument(
+        "--reverberation-db",
+        type=lambda s: parse_range(s, "reverberation-db"),
+        default=None,
+        help="first reverberation between the probe face and the tissue, LO:HI dB below the direct echo, drawn per "
+        "scene (default: none; e.g. --reverberation-db=-40:-20 copies the fascia above a vessel into its lumen)",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd)
 
@@ -586,6 +606,7 @@ def _cmd(a) -> int:
         wall_contrast=a.wall_contrast,
         lateral_mm=a.lateral_mm,
         lumen_echo_db=a.lumen_echo_db,
+        reverberation_db=a.reverberation_db,
     )
     m = run(cfg, a.out, workers=a.workers, shard=a.shard, progress=not a.quiet)
     if m is not None:

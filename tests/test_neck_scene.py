@@ -145,6 +145,7 @@ def test_lumen_echo_changes_only_the_lumen_and_shows_in_the_image(tmp_path, data
         return float(np.mean(vals))
 
     assert lumen_grey(["--lumen-echo-db=-20:-20"]) > lumen_grey([]) + 5.0
+    assert lumen_grey(["--reverberation-db=-20:-20"]) > lumen_grey([]) + 5.0
 
 
 def test_lumen_echo_out_of_range_is_one_line(tmp_path, data_cli, capsys):
@@ -152,3 +153,7 @@ def test_lumen_echo_out_of_range_is_one_line(tmp_path, data_cli, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--lumen-echo-db" in err[0]
     assert not (tmp_path / "a").exists() or not any((tmp_path / "a").iterdir())
+    rc = data_cli(["simulate", "--n", "2", "--reverberation-db=-30:-5", "--quiet", "--out", tmp_path / "c"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--reverberation-db -30:-5" in err[0]
+    assert not (tmp_path / "c").exists() or not any((tmp_path / "c").iterdir())

@@ -65,6 +65,26 @@ def test_scatter_stage_lumen_fluid_and_soft_edge():
     assert 0.05 < np.mean(inten[just_in]) / np.mean(inten[tissue]) < 0.6
 
 
+def test_reverberation_shows_the_echo_of_half_the_depth_at_its_level():
+    """A bright line at 8 mm reappears at 16 mm, the set number of dB below it after TGC (up to the focal gain
+    between the two depths), and nowhere else; without ``reverberation_db`` the power is untouched."""
+    sim = Simulator(Phantom(tissue=replace(HOMO, reverberation_db=-30.0), seed=2))
+    fg = sim.frame_geometry(pose(), ST)
+    _, row_amp, row_gain = sim.attenuation_and_gain(sim.scatter_field(fg), fg)
+    v_line, _ = rows_cols(8.0, 0.0)
+    power = np.zeros((G.height_px, G.width_px), np.float32)
+    power[v_line] = 1e4
+    out = sim.add_reverberation(power, fg, row_amp, row_gain)
+    extra = (out - power).sum(axis=1)
+    v_copy = int(np.argmax(extra))
+    assert abs(fg.z_rows_mm[v_copy] - 2.0 * fg.z_rows_mm[v_line]) <= 1.5 * G.spacing_z_mm
+    level_db = 10 * np.log10(extra[v_copy] / power[v_line].sum())
+    assert -33.5 < level_db < -26.5
+    assert extra[: v_copy - 4].max() == 0.0 and extra[v_copy + 5 :].max() == 0.0
+    plain = Simulator(Phantom(tissue=HOMO, seed=2))
+    assert plain.add_reverberation(power, fg, row_amp, row_gain) is power
+
+
 def test_scatter_stage_partial_volume_across_the_slice_blurs_oblique_edges():
     """A vessel crossing the slice obliquely has a soft lateral edge over the slice thickness x tan(angle)."""
     sim = Simulator(Phantom(vessels=(tube(4.0, **WALL_LESS),), tissue=HOMO, seed=2), Effects(texture=False))

@@ -28,7 +28,10 @@ be run and tested on its own (see README "Simulator"):
    integrated along each beam (column) with the local coefficient (fluid barely
    attenuates: posterior enhancement; bubbles shadow), TGC (settable slope,
    compensating the nominal loss by default) and focal gain; an electronic
-   noise floor is added before TGC, so it rises with depth.
+   noise floor is added before TGC, so it rises with depth. Optionally
+   (:meth:`Simulator.add_reverberation`, ``TissueParams.reverberation_db``) the
+   first reverberation between the probe face and the tissue: the echo of depth
+   z / 2 shown again at depth z, the haze real lumens hold below bright fascia.
 5. Masks (:meth:`Simulator.lumen_masks`): the exact lumen cross-section in the
    image plane; pixels whose centre lies within the boundary's sagitta of it
    are supersampled 4x4 and kept when at least half their area is lumen (for the
@@ -47,6 +50,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 
+import cv2
 import numba
 import numpy as np
 
@@ -65,6 +69,7 @@ ELEVATION_STEP_MM = 0.3  # spacing of the world-anchored elevation samples
 N_ELEVATION = 4  # 4 at 0.3 mm decorrelate out of plane as 5 at 0.25 mm did (within 2 %), 20 % cheaper
 ELEVATION_FOCUS_MM = 18.0  # elevation lens focus (L11-5v-like)
 NOISE_DB = -70.0  # electronic noise floor relative to the tissue echo before TGC
+REVERB_SPREAD_MM = 0.5  # lateral spread of a reverberation: two more passes through the beam
 MAX_VESSELS = K.MAX_VESSELS
 COARSE_STEP_PX = 8  # grid of the slowly varying texture (bilinearly resized)
 _NOISE = (np.random.default_rng(20211).standard_normal((2, K.NOISE_TABLE, K.NOISE_TABLE)) / np.sqrt(2.0)).astype(
@@ -597,6 +602,24 @@ class Simulator:
         K.echo_power_kernel(re, im, att, row_amp, row_gain, noise_amp, _NOISE, ox, oy, power)
         return power
 
+    def add_reverberation(
+        self, power: np.ndarray, fg: FrameGeometry, row_amp: np.ndarray, row_gain: np.ndarray
+    ) -> np.ndarray:
+        """Echo power plus the first reverberation (stage 4b): what returned from depth z / 2 is reflected by the
+        probe face, travels to z / 2 and back once more and arrives as if from depth z, in the same column. It
+        has passed the nominal round trip to z / 2 twice and takes the TGC of depth z; two more passes through the
+        beam spread it sideways (REVERB_SPREAD_MM). Each row at z shows the row at z / 2, so a layer's copy is
+        twice as thick as the layer; reverberations between two different reflectors are left out."""
+        level_db = self.phantom.tissue.reverberation_db
+        if level_db is None:
+            return power
+        z = fg.z_rows_mm
+        half = np.clip(np.rint((z / 2.0 - fg.grid.z0_mm) / fg.grid.dz_mm).astype(np.int64), 0, len(z) - 1)
+        g2 = row_gain.astype(np.float64) ** 2
+        per_row = 10.0 ** (level_db / 10.0) * row_amp[half].astype(np.float64) ** 2 * g2 / g2[half]
+        copy = cv2.GaussianBlur(power[half], (0, 0), sigmaX=REVERB_SPREAD_MM / fg.grid.dx_mm, sigmaY=0.5)
+        return power + copy * per_row[:, None].astype(np.float32)
+
     # -- stage 5: masks --------------------------------------------------------------
     def lumen_masks(self, field: K.ScatterField, fg: FrameGeometry) -> dict[str, np.ndarray]:
         """Exact lumen cross-section of every vessel (stage 5)."""
@@ -635,6 +658,7 @@ class Simulator:
         re, im = self.apply_psf(field, fg)
         att, row_amp, row_gain = self.attenuation_and_gain(field, fg)
         power = self.echo_power(re, im, att, row_amp, row_gain, noise_seed)
+        power = self.add_reverberation(power, fg, row_amp, row_gain)
         masks = self.lumen_masks(field, fg)
         target = np.zeros(field.re.shape, np.uint8)
         for ves in self._vessels:
