@@ -3,7 +3,7 @@
     python benchmarks/label_efficiency.py --pretrain CKPT [--data DIR] [--out outputs/label_efficiency]
         [--recordings 1,2,3,5] [--frames 5,10,30] [--draws 3] [--steps 600] [--affine 0.8,0.2,0.7:1.3]
         [--inits pretrained,scratch] [--vessel-free DIR [--train-negatives [--negatives-steps 150]
-        [--negatives-extra DIR]]] [--only ID,...] [--torch-threads N]
+        [--negatives-extra DIR]]] [--cotrain SIM [--cotrain-ratio 1]] [--only ID,...] [--torch-threads N]
         [-- extra usseg-train options]
 
 Two experiments on a folder of labelled recordings (``sequence`` / ``recording``
@@ -34,6 +34,9 @@ every run: from its fine-tuned model, ``--negatives-steps`` of dice + BCE at lr
 3e-4 on the same labelled frames plus the training recordings' vessel-free views
 (empty masks: "no vessel here") and any ``--negatives-extra`` folder (the recipe
 adds 60 simulated views beside the artery); that stage's model is the one scored.
+
+``--cotrain SIM`` fine-tunes on ``--cotrain-ratio`` simulated frames per labelled
+frame (links to SIM's training split, evenly spread) beside the labelled ones.
 """
 
 from __future__ import annotations
@@ -174,6 +177,30 @@ def validation_folder(sim: Path, out: Path, n: int = 20) -> Path:
                 link.symlink_to(files[name].resolve())
         rows.append({"name": name, "sweep_id": "val", "split": "val"})
     write_manifest(out, {"source": str(sim)}, rows)
+    return out
+
+
+def cotrain_subset(sim: Path, out: Path, n: int, exclude: frozenset[str] = frozenset()) -> Path:
+    """Links to ``n`` simulated frames of ``sim``'s training split (less ``exclude``: the monitor's), evenly
+    spread over it, all in the training split: fine-tuning on them beside the real frames keeps the simulated
+    prior where the labels are few."""
+    if (out / MANIFEST_NAME).is_file():
+        return out
+    index = open_dataset(sim)
+    pool = [x for x in index.names if index.rows.get(x, {}).get("split", "train") == "train" and x not in exclude]
+    if len(pool) < n:
+        raise UsageError(f"--cotrain {sim}: {len(pool)} training frames, {n} wanted; lower --cotrain-ratio")
+    pick = [pool[int(i * len(pool) / n)] for i in range(n)]
+    for sub in ("images", "masks"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    rows = []
+    for name in pick:
+        for sub, files in (("images", index.image_files), ("masks", index.mask_files)):
+            link = out / sub / files[name].name
+            if not link.exists():
+                link.symlink_to(files[name].resolve())
+        rows.append({"name": name, "sweep_id": index.rows.get(name, {}).get("sweep_id", "sim"), "split": "train"})
+    write_manifest(out, {"source": str(sim), "note": "simulated frames trained beside the labelled ones"}, rows)
     return out
 
 
@@ -400,6 +427,19 @@ def main(argv: list[str]) -> int:
         "--negatives-extra", type=Path, action="append", default=[], metavar="DIR",
         help="more vessel-free views for that stage (repeatable; the recipe adds simulated ones)",
     )  # fmt: skip
+    ap.add_argument(
+        "--cotrain",
+        type=Path,
+        default=None,
+        metavar="SIM",
+        help="fine-tune on simulated frames of SIM's training split beside the labelled ones",
+    )
+    ap.add_argument(
+        "--cotrain-ratio",
+        type=float,
+        default=1.0,
+        help="simulated frames per labelled frame with --cotrain (default 1: half of each batch on average)",
+    )
     ap.add_argument("--only", default="", metavar="ID[,ID]", help="run only these planned choices (e.g. rec1_0022)")
     a = ap.parse_args(argv)
     if not a.pretrain.is_file():
@@ -415,6 +455,10 @@ def main(argv: list[str]) -> int:
         raise UsageError("--negatives-extra and --negatives-steps need --train-negatives")
     if a.negatives_steps < 1:
         raise UsageError(f"--negatives-steps {a.negatives_steps}: must be at least 1")
+    if a.cotrain is not None and not (a.cotrain / "images").is_dir():
+        raise UsageError(f"--cotrain {a.cotrain}: no images/ folder; give a simulated dataset folder")
+    if a.cotrain_ratio <= 0 or (a.cotrain_ratio != 1.0 and a.cotrain is None):
+        raise UsageError(f"--cotrain-ratio {a.cotrain_ratio:g}: must be > 0 and goes with --cotrain SIM")
     for d in a.negatives_extra:
         if not (d / "images").is_dir():
             raise UsageError(f"--negatives-extra {d}: no images/ folder; give a dataset folder of vessel-free views")
@@ -449,12 +493,14 @@ def main(argv: list[str]) -> int:
         val_src = Path(cfg["data"][0])
     a.out.mkdir(parents=True, exist_ok=True)
     val = validation_folder(val_src, a.out / "val_sim")
+    monitor = frozenset(open_dataset(val).names)
     results_path = a.out / "results.jsonl"
     done = {}
     if results_path.is_file():
         for line in results_path.read_text().splitlines():
             r = json.loads(line)
-            if r.get("negatives_steps") == stage_steps:  # a run of the other kind does not count as done
+            if r.get("negatives_steps") == stage_steps and bool(r.get("cotrain_frames")) == bool(a.cotrain):
+                # a run of the other kind does not count as done
                 done[(r["init"], r["id"])] = r
     jobs = [(init, run) for run in runs for init in inits if not only or run[0] in only]
     print(
@@ -468,14 +514,25 @@ def main(argv: list[str]) -> int:
         run.parent.mkdir(parents=True, exist_ok=True)
         sub = labelled_subset(a.data, a.out / "subsets" / rid, frames)
         n_lab = sum(len(v) for v in frames.values())
-        b = run_batch(frames, {}, batch)
+        n_sim = max(1, round(a.cotrain_ratio * n_lab)) if a.cotrain else 0
+        train_data = [sub] + (
+            [cotrain_subset(a.cotrain, a.out / "subsets" / f"{rid}_sim{n_sim}", n_sim, monitor)] if n_sim else []
+        )
+        b = min(batch, run_batch(frames, {}, batch) + n_sim)
+        sim_text = f" + {n_sim} simulated" if n_sim else ""
         print(
-            f"[{k}/{len(jobs)}] {init} {rid}: {n_lab} labelled frames (batch {b}), held out {len(held)} recordings ...",
+            f"[{k}/{len(jobs)}] {init} {rid}: {n_lab} labelled{sim_text} frames (batch {b}), "
+            f"held out {len(held)} recordings ...",
             flush=True,
         )
         if steps_done(run) < a.steps:
             fine_tune(
-                run, [sub], val, str(a.pretrain) if init == "pretrained" else None, a, [*extra, "--batch-size", str(b)]
+                run,
+                train_data,
+                val,
+                str(a.pretrain) if init == "pretrained" else None,
+                a,
+                [*extra, "--batch-size", str(b)],
             )
         scored = run
         if a.train_negatives:
@@ -485,7 +542,7 @@ def main(argv: list[str]) -> int:
         dice = score(scored, a.data, sub, held)
         fp = false_positive_rate(scored, a.vessel_free, held) if a.vessel_free else None
         r = {"init": init, "id": rid, "experiment": exp, "count": count, "n_labelled_frames": n_lab,
-             "batch": b, "train": sorted(frames), "dice": dice, "false_positive_rate": fp,
+             "batch": b, "train": sorted(frames), "cotrain_frames": n_sim, "dice": dice, "false_positive_rate": fp,
              "negatives_steps": stage_steps,
              "minutes": (time.perf_counter() - t0) / 60}  # fmt: skip
         with open(results_path, "a") as f:
@@ -500,6 +557,7 @@ def main(argv: list[str]) -> int:
     summary = {"data": str(a.data), "pretrain": str(a.pretrain), "steps": a.steps, "affine": a.affine,
                "negatives": {"steps": stage_steps, "vessel_free": str(a.vessel_free),
                              "extra": [str(d) for d in a.negatives_extra]} if a.train_negatives else None,
+               "cotrain": {"sim": str(a.cotrain), "ratio": a.cotrain_ratio} if a.cotrain else None,
                "train_args": extra, "draws": a.draws, "goals": GOALS, "rows": rows}  # fmt: skip
     atomic_write_json(a.out / "summary.json", summary)
     atomic_write_text(a.out / "table.md", table_md(rows))

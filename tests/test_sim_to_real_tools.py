@@ -49,6 +49,8 @@ def folders(tmp_path_factory) -> dict[str, Path]:
         ("one", ["--recordings", "1", "--frames", ""], "at least two"),  # one recording, a split by recording
         ("four", ["--recordings", "2", "--frames", "", "--", "--batch-size", "x"], "--batch-size 'x'"),
         ("four", ["--recordings", "1", "--frames", "", "--negatives-steps", "50"], "need --train-negatives"),
+        ("four", ["--recordings", "1", "--frames", "", "--cotrain-ratio", "2"], "goes with --cotrain"),
+        ("four", ["--recordings", "1", "--frames", "", "--cotrain", "/no/such/sim"], "no images/ folder"),
     ],
 )
 def test_label_efficiency_refuses_in_one_line(folders, data, args, says):
@@ -68,6 +70,27 @@ def test_label_efficiency_runs_with_fewer_frames_than_a_batch_train_on_all_of_th
     assert le.run_batch(five, {}, 10) == 5 and le.run_batch(five, {}, 4) == 4
     assert le.run_batch(five, {"x": 3, "y": 50}, 10) == 8  # the held-out recording's negatives do not train
     assert le.batch_size_of(["--lr", "1e-4", "--batch-size=4"]) == 4 and le.batch_size_of([]) == 10
+
+
+def test_label_efficiency_cotrain_links_training_frames_but_not_the_monitors(tmp_path):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import label_efficiency as le
+
+    from usseg.dataset import open_dataset
+    from usseg.errors import UsageError
+
+    sim = make_dataset(tmp_path / "sim", n=12, n_sweeps=3)
+    manifest = json.loads((sim / "dataset.json").read_text())
+    for row in manifest["frames"]:
+        row["split"] = "val" if row["name"] in ("f0000", "f0001") else "train"
+    (sim / "dataset.json").write_text(json.dumps(manifest))
+    sub = le.cotrain_subset(sim, tmp_path / "co", 5, exclude=frozenset({"f0002"}))
+    index = open_dataset(sub)
+    assert len(index.names) == 5 and not {"f0000", "f0001", "f0002"} & set(index.names)
+    assert all(index.rows[x]["split"] == "train" for x in index.names)
+    assert all((sub / "images" / f"{x}.png").resolve() == (sim / "images" / f"{x}.png").resolve() for x in index.names)
+    with pytest.raises(UsageError, match="9 training frames, 10 wanted"):
+        le.cotrain_subset(sim, tmp_path / "co2", 10, exclude=frozenset({"f0002"}))
 
 
 def test_label_efficiency_table_counts_the_runs_of_one_init_alone():
