@@ -39,6 +39,7 @@ from usseg.phantom import (
     Reflector,
     TissueParams,
     Vessel,
+    fat_lobules,
     neck_layers,
     neck_vessels,
     random_layers,
@@ -81,6 +82,8 @@ class SimConfig:
     # first reverberation between the probe face and the tissue, dB below the direct echo, drawn per scene (None:
     # none): real lumens hold copies of the fascia above them, strongest under bright superficial lines
     reverberation_db: tuple | None = None
+    # share of neck sweeps whose subcutaneous fat is dark lobules between thin septa (usseg.phantom.fat_lobules)
+    fat_lobule_rate: float = 0.0
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -132,6 +135,8 @@ def check_config(cfg: SimConfig) -> None:
         raise UsageError(f"--lateral-mm {cfg.lateral_mm}: must be within 0..18 mm (half the 37.5 mm array)")
     if not (0 <= cfg.no_vessel_rate <= 1):
         raise UsageError("--no-vessel-rate must be within 0..1")
+    if not (0 <= cfg.fat_lobule_rate <= 1):
+        raise UsageError(f"--fat-lobule-rate {cfg.fat_lobule_rate:g}: must be within 0..1 (a share of the sweeps)")
     if not (0 <= cfg.distractor_rate <= 1):
         raise UsageError("--distractor-rate must be within 0..1")
     if not (0 <= min(cfg.tilt_deg) and max(cfg.tilt_deg) < 80):
@@ -273,6 +278,9 @@ def plan_sweep(cfg: SimConfig, sweep: int) -> tuple[Phantom, AcquisitionSettings
     )
     if neck:
         layers = neck_layers(rng, settings.depth_mm, vessel_top_mm=vessel_top)
+        frng = np.random.default_rng([cfg.seed, sweep, 43])  # own stream: the default scenes stay as they were
+        if frng.uniform() < cfg.fat_lobule_rate:
+            layers = fat_lobules(frng, layers)
     else:
         layers = random_layers(rng, settings.depth_mm) if anatomy else ()
     if cfg.wall_contrast == "tissue" and layers:  # own stream: the default scenes stay as they were
@@ -565,6 +573,12 @@ def add_parser(sub) -> None:
         "e.g. --lumen-echo-db=-44:-26 adds the haze of real lumens)",
     )
     p.add_argument(
+        "--fat-lobule-rate",
+        type=float,
+        default=0.0,
+        help="--scene neck: share of sweeps whose subcutaneous fat is dark lobules between thin septa (default 0)",
+    )
+    p.add_argument(
         "--reverberation-db",
         type=lambda s: parse_range(s, "reverberation-db"),
         default=None,
@@ -607,6 +621,7 @@ def _cmd(a) -> int:
         lateral_mm=a.lateral_mm,
         lumen_echo_db=a.lumen_echo_db,
         reverberation_db=a.reverberation_db,
+        fat_lobule_rate=a.fat_lobule_rate,
     )
     m = run(cfg, a.out, workers=a.workers, shard=a.shard, progress=not a.quiet)
     if m is not None:

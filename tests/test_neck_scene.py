@@ -148,11 +148,39 @@ def test_lumen_echo_changes_only_the_lumen_and_shows_in_the_image(tmp_path, data
     assert lumen_grey(["--reverberation-db=-20:-20"]) > lumen_grey([]) + 5.0
 
 
+def test_fat_lobules_darken_the_fat_and_add_septa_above_the_muscle():
+    from usseg.phantom import region_echogenicity
+
+    base = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
+    lobes = replace(base, fat_lobule_rate=1.0)
+    checked = 0
+    for k in range(8):
+        a, sa, pa, _ = plan_sweep(base, k)
+        b, sb, pb, _ = plan_sweep(lobes, k)
+        assert sa == sb and repr(pa) == repr(pb) and a.vessels == b.vessels and a.tissue == b.tissue
+        n_septa = len(b.layers) - len(a.layers)
+        assert 1 <= n_septa <= 3 and b.layers[1 + n_septa :] == a.layers[1:]  # the muscle and below: unchanged
+        skin, first_muscle = a.layers[0], a.layers[1]
+        assert replace(b.layers[0], echogenicity_below=skin.echogenicity_below) == skin
+        for sep in b.layers[1 : 1 + n_septa]:
+            assert skin.depth_mm + skin.thickness_mm < sep.depth_mm < first_muscle.depth_mm
+        x, y = b.vessels[0].points[0][:2]
+        fat_z = -(skin.depth_mm + skin.thickness_mm + 0.2 + skin.amplitude_mm)  # just below the skin line
+        if fat_z > float(first_muscle.height_mm(x, y)) and all(fat_z > float(s.height_mm(x, y)) for s in b.layers[1:]):
+            assert region_echogenicity(b.layers, x, y, fat_z) <= 0.12 < region_echogenicity(a.layers, x, y, fat_z)
+            checked += 1
+    assert checked >= 3
+
+
 def test_lumen_echo_out_of_range_is_one_line(tmp_path, data_cli, capsys):
     rc = data_cli(["simulate", "--n", "2", "--lumen-echo-db=-10:-3", "--quiet", "--out", tmp_path / "a"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--lumen-echo-db" in err[0]
     assert not (tmp_path / "a").exists() or not any((tmp_path / "a").iterdir())
+    rc = data_cli(["simulate", "--n", "2", "--fat-lobule-rate", "1.5", "--quiet", "--out", tmp_path / "d"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--fat-lobule-rate 1.5" in err[0]
+    assert not (tmp_path / "d").exists() or not any((tmp_path / "d").iterdir())
     rc = data_cli(["simulate", "--n", "2", "--reverberation-db=-30:-5", "--quiet", "--out", tmp_path / "c"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--reverberation-db -30:-5" in err[0]

@@ -363,6 +363,32 @@ def neck_layers(rng: np.random.Generator, max_depth_mm: float, vessel_top_mm: fl
     return tuple(layers)
 
 
+def fat_lobules(rng: np.random.Generator, layers: tuple) -> tuple:
+    """``neck_layers`` with the subcutaneous fat as real necks often show it: dark lobules (2-12 % of the gel's
+    echogenicity) between 1-3 thin, wavy septa that cross. Without them the fat is a grey band, the net never
+    sees a dark region near the skin that is not a vessel, and marks the dark fat of real frames."""
+    skin, rest = layers[0], layers[1:]
+    top = skin.depth_mm + skin.thickness_mm
+    bottom = max(rest[0].depth_mm if rest else top + 4.0, top + 1.0)
+    dark = float(np.exp(rng.uniform(np.log(0.02), np.log(0.12))))
+    septa = tuple(
+        Layer(
+            depth_mm=float(rng.uniform(top + 0.3, bottom - 0.3)),
+            amplitude_mm=float(rng.uniform(0.3, 1.5)),
+            wavelength_x_mm=float(rng.uniform(6.0, 20.0)),
+            wavelength_y_mm=float(rng.uniform(20.0, 80.0)),
+            phase_x=float(rng.uniform(0, 2 * np.pi)),
+            phase_y=float(rng.uniform(0, 2 * np.pi)),
+            echogenicity_below=dark * float(np.exp(rng.uniform(-0.4, 0.4))),
+            reflectivity=float(rng.uniform(0.04, 0.15)),
+            thickness_mm=float(rng.uniform(0.1, 0.3)),
+            scatterer_density_below=skin.scatterer_density_below,
+        )
+        for _ in range(int(rng.integers(1, 4)))
+    )
+    return (replace(skin, echogenicity_below=dark), *septa, *rest)
+
+
 def _fascia(rng: np.random.Generator, depth_mm: float, amplitude: tuple, echo: tuple) -> Layer:
     return Layer(
         depth_mm=float(depth_mm),
