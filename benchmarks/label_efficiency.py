@@ -55,7 +55,7 @@ from carotid_cv import DEFAULT_DATA, train_command, vessel_free_score  # benchma
 
 from usseg.atomic import atomic_write_json, atomic_write_text
 from usseg.cli_util import run_cli
-from usseg.dataset import MANIFEST_NAME, natural_key, open_dataset, write_manifest
+from usseg.dataset import MANIFEST_NAME, DatasetIndex, natural_key, open_dataset, write_manifest
 from usseg.errors import UsageError
 from usseg.grouping import recording_of
 
@@ -140,23 +140,26 @@ def short(recording: str) -> str:
     return digits[-4:] if len(digits) >= 4 else recording
 
 
+def link_frames(index: DatasetIndex, out: Path, rows: list[dict], info: dict) -> Path:
+    """A dataset folder at ``out`` of links to ``index``'s frames named in ``rows`` (its manifest rows)."""
+    for sub in ("images", "masks"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    for row in rows:
+        for sub, files in (("images", index.image_files), ("masks", index.mask_files)):
+            link = out / sub / files[row["name"]].name
+            if not link.exists():
+                link.symlink_to(files[row["name"]].resolve())
+    write_manifest(out, info, rows)
+    return out
+
+
 def labelled_subset(data: Path, out: Path, frames: dict[str, list[str]]) -> Path:
     """A dataset folder of links to the chosen real frames, every one in the training split."""
     if (out / MANIFEST_NAME).is_file():
         return out
-    index = open_dataset(data)
-    rows = []
-    for sub in ("images", "masks"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    for rec, names in frames.items():
-        for n in names:
-            for sub, files in (("images", index.image_files), ("masks", index.mask_files)):
-                link = out / sub / files[n].name
-                if not link.exists():
-                    link.symlink_to(files[n].resolve())
-            rows.append({"name": n, "sequence": rec, "split": "train"})
-    write_manifest(out, {"source": str(data), "note": "links to labelled frames (label-efficiency benchmark)"}, rows)
-    return out
+    rows = [{"name": n, "sequence": rec, "split": "train"} for rec, names in frames.items() for n in names]
+    info = {"source": str(data), "note": "links to labelled frames (label-efficiency benchmark)"}
+    return link_frames(open_dataset(data), out, rows, info)
 
 
 def validation_folder(sim: Path, out: Path, n: int = 20) -> Path:
@@ -167,17 +170,7 @@ def validation_folder(sim: Path, out: Path, n: int = 20) -> Path:
     if not index.names:
         raise UsageError(f"{sim}: no simulated frames for the validation monitor; give --val-data")
     pick = index.names[:: max(1, len(index.names) // n)][:n]
-    for sub in ("images", "masks"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    rows = []
-    for name in pick:
-        for sub, files in (("images", index.image_files), ("masks", index.mask_files)):
-            link = out / sub / files[name].name
-            if not link.exists():
-                link.symlink_to(files[name].resolve())
-        rows.append({"name": name, "sweep_id": "val", "split": "val"})
-    write_manifest(out, {"source": str(sim)}, rows)
-    return out
+    return link_frames(index, out, [{"name": x, "sweep_id": "val", "split": "val"} for x in pick], {"source": str(sim)})
 
 
 def cotrain_subset(sim: Path, out: Path, n: int, exclude: frozenset[str] = frozenset()) -> Path:
@@ -190,18 +183,13 @@ def cotrain_subset(sim: Path, out: Path, n: int, exclude: frozenset[str] = froze
     pool = [x for x in index.names if index.rows.get(x, {}).get("split", "train") == "train" and x not in exclude]
     if len(pool) < n:
         raise UsageError(f"--cotrain {sim}: {len(pool)} training frames, {n} wanted; lower --cotrain-ratio")
-    pick = [pool[int(i * len(pool) / n)] for i in range(n)]
-    for sub in ("images", "masks"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    rows = []
-    for name in pick:
-        for sub, files in (("images", index.image_files), ("masks", index.mask_files)):
-            link = out / sub / files[name].name
-            if not link.exists():
-                link.symlink_to(files[name].resolve())
-        rows.append({"name": name, "sweep_id": index.rows.get(name, {}).get("sweep_id", "sim"), "split": "train"})
-    write_manifest(out, {"source": str(sim), "note": "simulated frames trained beside the labelled ones"}, rows)
-    return out
+    rows = [
+        {"name": x, "sweep_id": index.rows.get(x, {}).get("sweep_id", "sim"), "split": "train"}
+        for x in (pool[int(i * len(pool) / n)] for i in range(n))
+    ]
+    return link_frames(
+        index, out, rows, {"source": str(sim), "note": "simulated frames trained beside the labelled ones"}
+    )
 
 
 def steps_done(run: Path) -> int:

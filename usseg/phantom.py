@@ -365,8 +365,8 @@ def neck_layers(rng: np.random.Generator, max_depth_mm: float, vessel_top_mm: fl
 
 def fat_lobules(rng: np.random.Generator, layers: tuple) -> tuple:
     """``neck_layers`` with the subcutaneous fat as real necks often show it: dark lobules (2-12 % of the gel's
-    echogenicity) between 1-3 thin, wavy septa that cross. Without them the fat is a grey band, the net never
-    sees a dark region near the skin that is not a vessel, and marks the dark fat of real frames."""
+    echogenicity) between 1-3 thin, wavy septa that cross. Without them the fat is a grey band and no dark region
+    near the skin is ever a non-vessel, while some zero-shot nets mark the dark fat of real frames as vessels."""
     skin, rest = layers[0], layers[1:]
     top = skin.depth_mm + skin.thickness_mm
     bottom = max(rest[0].depth_mm if rest else top + 4.0, top + 1.0)
