@@ -120,6 +120,7 @@ def test_lateral_mm_out_of_range_is_refused(tmp_path, data_cli, capsys):
 
 
 def test_lumen_echo_changes_only_the_lumen_and_shows_in_the_image(tmp_path, data_cli):
+    """Lumen haze changes nothing but the lumen; it and reverberation both brighten the rendered lumen."""
     clean = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
     hazy = replace(clean, lumen_echo_db=(-40.0, -26.0))
     drawn = []
@@ -172,7 +173,7 @@ def test_fat_lobules_darken_the_fat_and_add_septa_above_the_muscle():
     assert checked >= 3
 
 
-def test_lumen_echo_out_of_range_is_one_line(tmp_path, data_cli, capsys):
+def test_lumen_fat_and_reverberation_options_out_of_range_are_one_line(tmp_path, data_cli, capsys):
     rc = data_cli(["simulate", "--n", "2", "--lumen-echo-db=-10:-3", "--quiet", "--out", tmp_path / "a"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--lumen-echo-db" in err[0]
