@@ -143,17 +143,20 @@ def check_config(cfg: SimConfig) -> None:
         raise UsageError("--tilt-deg must be within 0..80 degrees")
     if min(cfg.force_n) < 0 or max(cfg.force_n) > 25:
         raise UsageError("--force-n must be within 0..25 N (the robot's safety limit)")
-    if cfg.reverberation_db is not None and not -60.0 <= cfg.reverberation_db[0] <= cfg.reverberation_db[1] <= -10.0:
-        lo, hi = cfg.reverberation_db
-        raise UsageError(
-            f"--reverberation-db {lo:g}:{hi:g}: must lie within -60..-10 dB of the direct echo "
-            "(a probe face and skin reflect a few percent of the power at most)"
-        )
-    if cfg.lumen_echo_db is not None and not -80.0 <= cfg.lumen_echo_db[0] <= cfg.lumen_echo_db[1] <= -6.0:
-        raise UsageError(
-            f"--lumen-echo-db {cfg.lumen_echo_db[0]:g}:{cfg.lumen_echo_db[1]:g}: must lie within -80..-6 dB of the gel "
-            "(a lumen as bright as the tissue around it is no lumen)"
-        )
+    _check_db_range(
+        "--reverberation-db",
+        cfg.reverberation_db,
+        (-60.0, -10.0),
+        "of the direct echo (a probe face and skin reflect a few percent of the power at most)",
+    )
+    _check_db_range("--lumen-echo-db", cfg.lumen_echo_db, (-80.0, -6.0),
+                    "of the gel (a lumen as bright as the tissue around it is no lumen)")  # fmt: skip
+
+
+def _check_db_range(flag: str, lohi: tuple | None, limits: tuple[float, float], why: str) -> None:
+    """An optional LO:HI dB range must lie within ``limits``; ``why`` says relative to what, and why."""
+    if lohi is not None and not limits[0] <= lohi[0] <= lohi[1] <= limits[1]:
+        raise UsageError(f"{flag} {lohi[0]:g}:{lohi[1]:g}: must lie within {limits[0]:g}..{limits[1]:g} dB {why}")
 
 
 def _draw_target_axis(
@@ -565,25 +568,19 @@ def add_parser(sub) -> None:
         help="scenes with tissue layers: vessel walls 1-3x as echogenic as the gel (gel: a bright ring in dark "
         "muscle) or 0.5-3x the tissue around them (tissue: ringless vessels in dark muscle, as in vivo)",
     )
-    p.add_argument(
-        "--lumen-echo-db",
-        type=lambda s: parse_range(s, "lumen-echo-db"),
-        default=None,
-        help="the lumen's clutter in dB of the gel, LO:HI drawn per scene (default -44 dB: a clean, black lumen; "
-        "e.g. --lumen-echo-db=-44:-26 adds the haze of real lumens)",
-    )
+    for flag, text in (
+        ("lumen-echo-db", "the lumen's clutter in dB of the gel, LO:HI drawn per scene (default -44 dB: a clean, "
+         "black lumen; e.g. --lumen-echo-db=-44:-26 adds the haze of real lumens)"),
+        ("reverberation-db", "first reverberation between the probe face and the tissue, LO:HI dB below the direct "
+         "echo, drawn per scene (default: none; e.g. --reverberation-db=-40:-20 copies the fascia above a vessel "
+         "into its lumen)"),
+    ):  # fmt: skip
+        p.add_argument(f"--{flag}", type=lambda s, f=flag: parse_range(s, f), default=None, help=text)
     p.add_argument(
         "--fat-lobule-rate",
         type=float,
         default=0.0,
         help="--scene neck: share of sweeps whose subcutaneous fat is dark lobules between thin septa (default 0)",
-    )
-    p.add_argument(
-        "--reverberation-db",
-        type=lambda s: parse_range(s, "reverberation-db"),
-        default=None,
-        help="first reverberation between the probe face and the tissue, LO:HI dB below the direct echo, drawn per "
-        "scene (default: none; e.g. --reverberation-db=-40:-20 copies the fascia above a vessel into its lumen)",
     )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_cmd)
