@@ -75,8 +75,8 @@ class TissueParams:
     clump_gain: float = 2.0
     lumen_echogenicity: float = 0.006  # water / blood-mimicking fluid clutter: -44 dB of the gel
     # first-order reverberation: the echo from depth z / 2 bounces off the probe face and back once more, so it
-    # shows at depth z, in power this many dB below the direct echo of z / 2 (None: none). It is the structured
-    # haze of real lumens: the fascia above a vessel, copied into it
+    # shows at depth z, in power this many dB below the direct echo of z / 2 (None: none). One source of the haze
+    # in real lumens: the fascia above a vessel, copied into it
     reverberation_db: float | None = None
     contact_stiffness_n_per_mm: float = 2.0  # probe force -> surface indentation
     compression_depth_mm: float = 30.0  # depth over which indentation decays to zero

@@ -31,7 +31,7 @@ be run and tested on its own (see README "Simulator"):
    noise floor is added before TGC, so it rises with depth. Optionally
    (:meth:`Simulator.add_reverberation`, ``TissueParams.reverberation_db``) the
    first reverberation between the probe face and the tissue: the echo of depth
-   z / 2 shown again at depth z, the haze real lumens hold below bright fascia.
+   z / 2 shown again at depth z, one source of the haze in real lumens.
 5. Masks (:meth:`Simulator.lumen_masks`): the exact lumen cross-section in the
    image plane; pixels whose centre lies within the boundary's sagitta of it
    are supersampled 4x4 and kept when at least half their area is lumen (for the
