@@ -9,6 +9,7 @@ Rows:
   onnx realtime (network)   session.run only
   onnx realtime (wrapper)   SegmentationModel.segment on a uint8 frame: resize, normalise, run,
                             sigmoid, resize back, threshold, blob selection, contour
+  onnx realtime mirrored    the same network exported with --mirror (test-time mirroring: two passes)
   torch eager realtime      model(x) under torch.no_grad()
   onnx fast / torch fast    a base-8 real-time network on the 4x pooled frame (the closed loop's preset)
   onnx paper / torch paper  the 31 M-parameter classic U-Net (fewer frames: it is ~100x slower on CPU)
@@ -54,7 +55,7 @@ def timeit(fn, frames: int, warmup: int = 10) -> dict:
 
 
 def make_onnx(
-    cfg: UNetConfig, tmp: Path, name: str, hw=(256, 256), checkpoint: Path | None = None
+    cfg: UNetConfig, tmp: Path, name: str, hw=(256, 256), checkpoint: Path | None = None, mirror: bool = False
 ) -> tuple[Path, UNet]:
     ck = tmp / f"{name}.pt"
     if checkpoint is not None:
@@ -73,12 +74,12 @@ def make_onnx(
                 "pixel_spacing_mm": None,
             },
         )
-    out = tmp / f"{name}.onnx"
-    export_checkpoint(ck, out, log=lambda s: None)
+    out = tmp / f"{name}{'_mirror' if mirror else ''}.onnx"
+    export_checkpoint(ck, out, log=lambda s: None, mirror=mirror)
     return out, model.eval()
 
 
-def bench_model(label, onnx_path, model, threads, frames, rows, wrapper=False):
+def bench_model(label, onnx_path, model, threads, frames, rows, wrapper=False, eager=True):
     sm = SegmentationModel(onnx_path, threads=threads, device="cpu", spin=True)
     h, w = sm.input_hw
     x = np.random.default_rng(0).random((1, 1, h, w), dtype=np.float32)
@@ -89,9 +90,10 @@ def bench_model(label, onnx_path, model, threads, frames, rows, wrapper=False):
         quiet = SegmentationModel(onnx_path, threads=threads, device="cpu", spin=False)
         rows.append({"what": f"onnx {label} (wrapper, spin off)", **timeit(lambda: quiet.segment(frame), frames)})
         rows.append({"what": f"onnx {label} (wrapper, spin on)", **timeit(lambda: sm.segment(frame), frames)})
-    xt = torch.from_numpy(x)
-    with torch.no_grad():
-        rows.append({"what": f"torch eager {label}", **timeit(lambda: model(xt), frames)})
+    if eager:
+        xt = torch.from_numpy(x)
+        with torch.no_grad():
+            rows.append({"what": f"torch eager {label}", **timeit(lambda: model(xt), frames)})
 
 
 def main(argv=None) -> int:
@@ -132,6 +134,8 @@ def main(argv=None) -> int:
             rt_cfg, paper_cfg = preset_config("realtime"), preset_config("paper")
             rt_path, rt_model = make_onnx(rt_cfg, tmp, "realtime", checkpoint=args.checkpoint_realtime)
             bench_model("realtime", rt_path, rt_model, args.threads, args.frames, rows, wrapper=True)
+            rt_mirror, _ = make_onnx(rt_cfg, tmp, "realtime", checkpoint=args.checkpoint_realtime, mirror=True)
+            bench_model("realtime mirrored", rt_mirror, rt_model, args.threads, args.frames, rows, True, eager=False)
             fast_path, fast_model = make_onnx(preset_config("fast"), tmp, "fast")
             bench_model("fast", fast_path, fast_model, args.threads, args.frames, rows, wrapper=True)
             pp_path, pp_model = make_onnx(paper_cfg, tmp, "paper")

@@ -3,8 +3,8 @@
     python benchmarks/label_efficiency.py --pretrain CKPT [--data DIR] [--out outputs/label_efficiency]
         [--recordings 1,2,3,5] [--frames 5,10,30] [--draws 3] [--steps 600] [--affine 0.8,0.2,0.7:1.3]
         [--inits pretrained,scratch] [--vessel-free DIR [--train-negatives [--negatives-steps 150]
-        [--negatives-extra DIR]]] [--cotrain SIM [--cotrain-ratio 1]] [--only ID,...] [--torch-threads N]
-        [-- extra usseg-train options]
+        [--negatives-extra DIR]]] [--cotrain SIM [--cotrain-ratio 1]] [--mirror] [--only ID,...]
+        [--torch-threads N] [-- extra usseg-train options]
 
 Two experiments on a folder of labelled recordings (``sequence`` / ``recording``
 of its manifest; split and scored by recording, never by frame):
@@ -37,6 +37,12 @@ adds 60 simulated views beside the artery); that stage's model is the one scored
 
 ``--cotrain SIM`` fine-tunes on ``--cotrain-ratio`` simulated frames per labelled
 frame (links to SIM's training split, evenly spread) beside the labelled ones.
+
+``--mirror`` scores each model exported with ``usseg-export onnx --mirror`` (test-time
+mirroring: the mean of the net on the frame and on its left-right flip). Trainings
+are shared with the plain scores; the results are kept apart (``heldout_mirror.json``,
+``summary_mirror.json``, ``table_mirror.md``, ``label_efficiency_mirror.png``), and
+``model.onnx`` in a run folder is the export scored last.
 """
 
 from __future__ import annotations
@@ -226,15 +232,16 @@ def score(
     checkpoint: str = "last.pt",
     name: str = "heldout",
     members: list[Path] | None = None,
+    mirror: bool = False,
 ) -> dict:
     """Dice per recording of ``run/checkpoint`` (or of the ensemble of ``members``' checkpoints), exported to
-    ``run/model.onnx`` (verified on ``verify``'s frames) and scored with tracking on the ``held`` recordings of
-    ``data`` (None: every recording); the summary is ``run/name.json``."""
+    ``run/model.onnx`` (verified on ``verify``'s frames; ``mirror``: ``usseg-export onnx --mirror``) and scored
+    with tracking on the ``held`` recordings of ``data`` (None: every recording); the summary is ``run/name.json``."""
     exe = Path(sys.executable).parent
     sources = [run / checkpoint] if members is None else [m / checkpoint for m in members]
     subprocess.run(
         [str(exe / "usseg-export"), "onnx", *[a for c in sources for a in ("--checkpoint", str(c))],
-         "--out", str(run / "model.onnx"), "--verify-data", str(verify)],
+         "--out", str(run / "model.onnx"), "--verify-data", str(verify), *(["--mirror"] if mirror else [])],
         check=True, stdout=subprocess.DEVNULL,
     )  # fmt: skip
     groups = [] if held is None else ["--groups", ",".join(held)]
@@ -247,9 +254,9 @@ def score(
     return {r: float(v["dice_mean"]) for r, v in sorted(s.get("per_recording", {}).items())}
 
 
-def false_positive_rate(run: Path, vessel_free: Path, held: list[str]) -> float | None:
-    """Share of the held-out recordings' vessel-free views in which the model reports a vessel."""
-    score = vessel_free_score(run, vessel_free, held, "vessel_free")
+def false_positive_rate(run: Path, vessel_free: Path, held: list[str], name: str = "vessel_free") -> float | None:
+    """Share of the held-out recordings' vessel-free views in which ``run/model.onnx`` reports a vessel."""
+    score = vessel_free_score(run, vessel_free, held, name)
     return None if score is None else score["rate"]
 
 
@@ -428,6 +435,10 @@ def main(argv: list[str]) -> int:
         default=1.0,
         help="simulated frames per labelled frame with --cotrain (default 1: half of each batch on average)",
     )
+    ap.add_argument(
+        "--mirror", action="store_true",
+        help="score the models with test-time mirroring (usseg-export onnx --mirror); the trainings are the same",
+    )  # fmt: skip
     ap.add_argument("--only", default="", metavar="ID[,ID]", help="run only these planned choices (e.g. rec1_0022)")
     a = ap.parse_args(argv)
     if not a.pretrain.is_file():
@@ -487,7 +498,11 @@ def main(argv: list[str]) -> int:
     if results_path.is_file():
         for line in results_path.read_text().splitlines():
             r = json.loads(line)
-            if r.get("negatives_steps") == stage_steps and bool(r.get("cotrain_frames")) == bool(a.cotrain):
+            if (r.get("negatives_steps"), bool(r.get("cotrain_frames")), bool(r.get("mirror"))) == (
+                stage_steps,
+                bool(a.cotrain),
+                a.mirror,
+            ):
                 # a run of the other kind does not count as done
                 done[(r["init"], r["id"])] = r
     jobs = [(init, run) for run in runs for init in inits if not only or run[0] in only]
@@ -527,11 +542,12 @@ def main(argv: list[str]) -> int:
             negs = negatives_subset(a.vessel_free, a.out / "subsets" / f"{rid}_negatives", sorted(frames))
             b_neg = min(batch, run_batch(frames, negatives, batch) + n_extra)
             scored = negatives_stage(run, sub, [negs, *a.negatives_extra], val, a, extra, b_neg)
-        dice = score(scored, a.data, sub, held)
-        fp = false_positive_rate(scored, a.vessel_free, held) if a.vessel_free else None
+        suffix = "_mirror" if a.mirror else ""
+        dice = score(scored, a.data, sub, held, name=f"heldout{suffix}", mirror=a.mirror)
+        fp = false_positive_rate(scored, a.vessel_free, held, f"vessel_free{suffix}") if a.vessel_free else None
         r = {"init": init, "id": rid, "experiment": exp, "count": count, "n_labelled_frames": n_lab,
              "batch": b, "train": sorted(frames), "cotrain_frames": n_sim, "dice": dice, "false_positive_rate": fp,
-             "negatives_steps": stage_steps,
+             "negatives_steps": stage_steps, "mirror": a.mirror,
              "minutes": (time.perf_counter() - t0) / 60}  # fmt: skip
         with open(results_path, "a") as f:
             f.write(json.dumps(r) + "\n")
@@ -546,11 +562,14 @@ def main(argv: list[str]) -> int:
                "negatives": {"steps": stage_steps, "vessel_free": str(a.vessel_free),
                              "extra": [str(d) for d in a.negatives_extra]} if a.train_negatives else None,
                "cotrain": {"sim": str(a.cotrain), "ratio": a.cotrain_ratio} if a.cotrain else None,
+               "mirror": a.mirror,
                "train_args": extra, "draws": a.draws, "goals": GOALS, "rows": rows}  # fmt: skip
-    atomic_write_json(a.out / "summary.json", summary)
-    atomic_write_text(a.out / "table.md", table_md(rows))
-    plot(rows, a.out / "label_efficiency.png")
-    print(table_md(rows) + f"-> {a.out / 'summary.json'}, {a.out / 'table.md'}, {a.out / 'label_efficiency.png'}")
+    suffix = "_mirror" if a.mirror else ""
+    outs = [a.out / f"summary{suffix}.json", a.out / f"table{suffix}.md", a.out / f"label_efficiency{suffix}.png"]
+    atomic_write_json(outs[0], summary)
+    atomic_write_text(outs[1], table_md(rows))
+    plot(rows, outs[2])
+    print(table_md(rows) + "-> " + ", ".join(map(str, outs)))
     return 0
 
 

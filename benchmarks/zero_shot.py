@@ -2,7 +2,7 @@
 
     python benchmarks/zero_shot.py [--data DIR] [--out outputs/zero_shot] [--seeds 0,1,2] [--ensemble K]
         [--checkpoint best.pt|last.pt|last.pt:optimiser] [--frames 1600] [--frames-per-sweep 8] [--steps 800] [--sim-seed 11]
-        [--weight-ema DECAY] [--vessel-free DIR] [--torch-threads N] [-- extra usseg-data simulate options]
+        [--weight-ema DECAY] [--mirror] [--vessel-free DIR] [--torch-threads N] [-- extra usseg-data simulate options]
 
 The first two stages of ``scripts/train_carotid.sh``: its simulated neck views (``NECK``, the same options;
 ``--frames`` of them, ``--frames-per-sweep`` per scene (8), ``--sim-seed``, 10 % beside the artery), then
@@ -26,7 +26,10 @@ already scored is kept, a killed training continues. Writes ``OUT/summary.json``
 writes the same files with a ``_last`` suffix: best.pt is chosen on simulated validation frames, which can
 pick a step that is far worse on real ones. ``--checkpoint last.pt:optimiser`` scores, for runs trained with
 ``--weight-ema``, the optimiser's own weights of the same last step (``_last_optimiser`` files): the average and
-the weights it averages, from one training. ``model.onnx`` in a seed's folder is the checkpoint scored last.
+the weights it averages, from one training. ``--mirror`` scores each model with test-time mirroring
+(``usseg-export onnx --mirror``: the mean of the net on the frame and on its left-right flip), from the same
+trainings, into files with a further ``_mirror`` suffix. ``model.onnx`` in a seed's folder is the export scored
+last.
 """
 
 from __future__ import annotations
@@ -133,7 +136,7 @@ def scored_row(folder: Path, tag: str, seed: int | list[int], members: list[Path
     views, and keep the row as ``folder/zero_shot{tag}.json`` (what a resumed run reads back)."""
     for run in members or [folder]:  # every member gets the file; its name is the same in each
         name = checkpoint_file(run, a.checkpoint)
-    dice = score(folder, a.data, a.data, None, checkpoint=name, name=f"real{tag}", members=members)
+    dice = score(folder, a.data, a.data, None, checkpoint=name, name=f"real{tag}", members=members, mirror=a.mirror)
     free = vessel_free_score(folder, a.vessel_free, None, f"vessel_free{tag}") if a.vessel_free else None
     row = seed_row(seed, dice, free, seconds / 60)
     atomic_write_json(folder / f"zero_shot{tag}.json", row)
@@ -228,10 +231,11 @@ def main(argv: list[str]) -> int:
     ap.add_argument(
         "--weight-ema", type=float, default=0.0, metavar="DECAY", help="usseg-train --weight-ema (default 0: off)"
     )
+    ap.add_argument("--mirror", action="store_true", help="score with test-time mirroring (usseg-export onnx --mirror)")
     a = ap.parse_args(argv)
     seeds = parse_seeds(a.seeds)
     groups = ensembles_of(seeds, a.ensemble)
-    tag = TAGS[a.checkpoint]
+    tag = TAGS[a.checkpoint] + ("_mirror" if a.mirror else "")
     if a.checkpoint == OPTIMISER and not a.weight_ema:
         raise UsageError(f"--checkpoint {OPTIMISER} needs runs trained with --weight-ema (give the same as theirs)")
     if not 0 <= a.weight_ema < 1:
@@ -285,7 +289,7 @@ def main(argv: list[str]) -> int:
         rows.append(row)
         print(f"[ensemble {k}/{len(groups)}] {label(row)}: mean {row['mean_of_recordings']:.3f}, worst "
               f"{row['worst']:.3f}", flush=True)  # fmt: skip
-    summary = {**plan, "checkpoint": a.checkpoint, "goals": GOALS, "seeds": [r for r in rows if "seed" in r],
+    summary = {**plan, "checkpoint": a.checkpoint, "mirror": a.mirror, "goals": GOALS, "seeds": [r for r in rows if "seed" in r],
                "ensembles": [r for r in rows if "seeds" in r]}  # fmt: skip
     outs = [a.out / f"summary{tag}.json", a.out / f"table{tag}.md", a.out / f"zero_shot{tag}.png"]
     atomic_write_json(outs[0], summary)

@@ -296,3 +296,29 @@ def test_ensemble_members_must_share_their_input(export_cli, tmp_path, capsys):
     near = tiny_checkpoint(tmp_path / "b" / "best.pt", spacing=(0.1502, 0.1598))  # another split of the same data
     assert export_cli(["onnx", "--checkpoint", str(a), "--checkpoint", str(near), "--out", str(out)]) == 0
     assert read_metadata(out)["pixel_spacing_mm"] == pytest.approx([0.1501, 0.1599])
+
+
+def test_mirror_averages_the_frame_and_its_left_right_flip(export_cli, tmp_path):
+    """--mirror: the probability is the mean of the net on the frame and, flipped back, on its mirror image."""
+    import onnxruntime as ort
+
+    path = tiny_checkpoint(tmp_path / "best.pt", seed=3)
+    assert export_cli(["onnx", "--checkpoint", str(path), "--mirror", "--out", str(tmp_path / "m.onnx")]) == 0
+    net = UNet(preset_config("tiny"))
+    net.load_state_dict(torch.load(path, weights_only=True)["model"])
+    net = net.eval().double()
+    x = torch.rand(3, 1, 64, 64)
+    with torch.no_grad():
+        p_plain = torch.sigmoid(net(x.double())).numpy()
+        p_mirror = torch.sigmoid(net(x.double().flip(-1))).numpy()[..., ::-1]  # numpy flip, not the model's
+    p = (p_plain + p_mirror) / 2
+    sess = ort.InferenceSession(str(tmp_path / "m.onnx"), providers=["CPUExecutionProvider"])
+    out = sess.run(None, {"image": x.numpy()})[0]
+    assert np.abs(out - (np.log(p) - np.log1p(-p))).max() < 1e-4
+    assert np.abs(out - (np.log(p_plain) - np.log1p(-p_plain))).max() > 1e-3  # the mirror view counts
+    # a mirrored frame gets the mirrored answer: the model is left-right symmetric by construction
+    out_flipped = sess.run(None, {"image": np.ascontiguousarray(x.numpy()[..., ::-1])})[0]
+    assert np.abs(out_flipped[..., ::-1] - out).max() < 1e-4
+    assert read_metadata(tmp_path / "m.onnx")["test_time_mirror"] is True
+    assert export_cli(["onnx", "--checkpoint", str(path), "--out", str(tmp_path / "p.onnx")]) == 0
+    assert read_metadata(tmp_path / "p.onnx")["test_time_mirror"] is False

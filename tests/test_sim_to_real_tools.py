@@ -311,3 +311,22 @@ def test_zero_shot_scores_the_optimisers_weights_of_a_weight_ema_run(train_cli, 
     assert zs.checkpoint_file(tmp_path / "plain", "last.pt") == "last.pt"
     with pytest.raises(UsageError, match="trained without --weight-ema"):
         zs.checkpoint_file(tmp_path / "plain", zs.OPTIMISER)
+
+
+def test_benchmark_mirror_scores_a_mirrored_export_and_keeps_the_plain_scores(train_cli, tmp_path):
+    """label_efficiency / zero_shot --mirror: the same training, exported with --mirror, scored into its own file."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import label_efficiency as le
+
+    from usseg.inference import read_metadata
+
+    data = make_dataset(tmp_path / "d", n=16, size_hw=(32, 32), n_sweeps=2)
+    run = tmp_path / "run"
+    tiny = ["--data", data, "--max-steps", 2, "--preset", "tiny", "--input-size", "32x32", "--batch-size", 4]
+    assert train_cli([*tiny, "--out", run, "--no-progress"]) == 0
+    plain = le.score(run, data, data, None)
+    assert read_metadata(run / "model.onnx")["test_time_mirror"] is False
+    mirrored = le.score(run, data, data, None, name="heldout_mirror", mirror=True)
+    assert read_metadata(run / "model.onnx")["test_time_mirror"] is True
+    kept = {r: v["dice_mean"] for r, v in json.loads((run / "heldout.json").read_text())["per_recording"].items()}
+    assert kept == plain and set(mirrored) == set(plain)  # the plain scores are not overwritten

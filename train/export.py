@@ -95,18 +95,27 @@ def _log_sum_exp0(v: torch.Tensor) -> torch.Tensor:
 
 
 class MeanProbability(torch.nn.Module):
-    """Several U-Nets as one: logit(mean_i sigmoid(z_i)), computed in log space so that it stays finite."""
+    """Several U-Nets as one: logit(mean_i sigmoid(z_i)), computed in log space so that it stays finite.
 
-    def __init__(self, members: list[UNet]):
+    With ``mirror`` each member also sees the frame flipped left-right (its output flipped back), as nnU-Net
+    predicts by default: the nets are trained with random horizontal flips, and which side of the screen the
+    jugular or the patient's midline is on depends only on how the probe is held."""
+
+    def __init__(self, members: list[UNet], mirror: bool = False):
         super().__init__()
         self.members = torch.nn.ModuleList(members)
+        self.mirror = mirror
 
     @property
     def size_divisor(self) -> int:
         return max(m.size_divisor for m in self.members)  # powers of two: the largest is their lcm
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        z = torch.stack([m(x) for m in self.members])
+        zs = [m(x) for m in self.members]
+        if self.mirror:
+            flipped = torch.flip(x, dims=[-1])
+            zs += [torch.flip(m(flipped), dims=[-1]) for m in self.members]
+        z = torch.stack(zs)
         return _log_sum_exp0(_log_sigmoid(z)) - _log_sum_exp0(_log_sigmoid(-z))
 
 
@@ -307,9 +316,10 @@ def export_checkpoint(
     log=print,
     verify_data: str | os.PathLike | None = None,
     mask_tolerance: float = MASK_TOLERANCE,
+    mirror: bool = False,
 ) -> dict:
-    """Export, verify and atomically write; returns the embedded metadata. Several checkpoints are one
-    ``MeanProbability`` model."""
+    """Export, verify and atomically write; returns the embedded metadata. Several checkpoints, or ``mirror``
+    (each frame also seen flipped left-right), are one ``MeanProbability`` model."""
     paths = [Path(checkpoint)] if isinstance(checkpoint, (str, os.PathLike)) else [Path(c) for c in checkpoint]
     out = Path(out)
     if out.suffix.lower() != ".onnx":
@@ -321,16 +331,18 @@ def export_checkpoint(
     members = [model_from_checkpoint(ck, str(p)) for ck, p in zip(ckpts, paths)]
     ckpt = ckpts[0]
     if len(paths) == 1:
-        source, model = str(paths[0]), members[0]
+        source = str(paths[0])
+        model: UNet | MeanProbability = MeanProbability(members, mirror=True) if mirror else members[0]
     else:
         check_members_agree(ckpts, paths)
-        source, model = f"the ensemble of {', '.join(map(str, paths))}", MeanProbability(members)
+        source, model = f"the ensemble of {', '.join(map(str, paths))}", MeanProbability(members, mirror=mirror)
     input_hw = tuple(int(v) for v in ckpt["input_hw"])
     if input_hw[0] % model.size_divisor or input_hw[1] % model.size_divisor:
         raise ExportError(f"{source}: input size {input_hw} is not divisible by {model.size_divisor}")
     meta = build_metadata(ckpt)
     if len(paths) > 1:
         meta.update(ensemble_metadata(ckpts, paths))
+    meta["test_time_mirror"] = bool(mirror)
     frames = load_verify_frames(verify_data, input_hw) if verify_data else None
     data = to_onnx_bytes(model, input_hw, meta)
     try:

@@ -1,11 +1,13 @@
 """``usseg-export onnx``: checkpoint -> verified ONNX model with embedded metadata.
 
-    usseg-export onnx --checkpoint RUN/best.pt [--checkpoint RUN2/best.pt ...] --out model.onnx [--fp16]
-        [--int8 --calibration DIR]
+    usseg-export onnx --checkpoint RUN/best.pt [--checkpoint RUN2/best.pt ...] --out model.onnx [--mirror]
+        [--fp16] [--int8 --calibration DIR]
 
 Several ``--checkpoint`` give one model whose probability is the mean of theirs
 (an ensemble: its zero-shot Dice varies less from draw to draw than one
-simulation-only training's, at the members' summed latency). The fp32 model is
+simulation-only training's, at the members' summed latency). ``--mirror`` also
+averages in each member's prediction on the frame flipped left-right (test-time
+mirroring, twice the latency). The fp32 model is
 always written (after verification). ``--fp16`` and
 ``--int8`` add ``MODEL.fp16.onnx`` / ``MODEL.int8.onnx`` beside it and report
 their Dice change on the calibration / validation folder and their latency.
@@ -38,6 +40,11 @@ def add_parser(subparsers) -> None:
         "vessel probabilities (e.g. simulation-only trainings with different --seed)",
     )
     p.add_argument("--out", required=True, type=Path, help="output .onnx path (written only if verification passes)")
+    p.add_argument(
+        "--mirror",
+        action="store_true",
+        help="average each network's probability with that of the frame flipped left-right (twice the latency)",
+    )
     p.add_argument(
         "--tolerance",
         type=float,
@@ -84,6 +91,7 @@ def run_onnx(args: argparse.Namespace) -> int:
         tolerance=args.tolerance,
         verify_data=args.verify_data,
         mask_tolerance=args.mask_tolerance,
+        mirror=args.mirror,
     )
     if args.fp16 or args.int8:
         from .variants import export_variants
