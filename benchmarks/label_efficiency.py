@@ -506,8 +506,9 @@ def main(argv: list[str]) -> int:
                 # a run of the other kind does not count as done
                 done[(r["init"], r["id"])] = r
     jobs = [(init, run) for run in runs for init in inits if not only or run[0] in only]
+    n_done = sum((init, run[0]) in done for init, run in jobs)
     print(
-        f"{len(jobs)} runs ({len(jobs) // len(inits)} label choices x {len(inits)} inits), {a.steps} steps each; {len(done)} done"
+        f"{len(jobs)} runs ({len(jobs) // len(inits)} label choices x {len(inits)} inits), {a.steps} steps each; {n_done} done"
     )
     for k, (init, (rid, exp, count, frames, held)) in enumerate(jobs, 1):
         if (init, rid) in done:
