@@ -3,7 +3,7 @@
     python benchmarks/carotid_cv.py --name NAME [--init CKPT | --init none] [--steps 1200] [--folds 3|loro]
                                     [--affine 0.8,0.2,0.7:1.3] [--data DIR] [--out outputs/carotid_cv]
                                     [--vessel-free DIR [--train-negatives [--negatives-steps 150]
-                                    [--negatives-extra DIR]]] [--sim-free DIR]
+                                    [--negatives-extra DIR]]] [--sim-free DIR] [--mirror]
                                     [-- extra usseg-train args]
 
 For every fold, trains on the other recordings (``usseg-train --holdout``,
@@ -25,7 +25,9 @@ lr 3e-4 on the fold's training recordings, their vessel-free views
 (``--holdout`` keeps the held-out ones out) and ``--negatives-extra DIR``
 (e.g. simulated vessel-free frames); the usseg-train options after ``--`` apply
 to the first stage only. ``--sim-free DIR`` scores a simulated vessel-free set
-the same way with every fold's model.
+the same way with every fold's model. ``--mirror`` exports every fold's model with test-time mirroring
+(``usseg-export onnx --mirror``, ``model_mirror.onnx``) and scores it into ``*_mirror`` files (``summary_mirror.json``,
+``per_recording_mirror.png``): trained folds are reused, so plain and mirrored come from the same weights.
 """
 
 from __future__ import annotations
@@ -51,8 +53,8 @@ THREE_FOLDS = [
 
 
 def recordings(data: Path) -> list[str]:
-    with open(data / "manifest.csv", newline="") as f:
-        return sorted({r["sequence"] for r in csv.DictReader(f)})
+    """The dataset's recordings by the rule usseg-train's --holdout splits by (usseg.grouping)."""
+    return sorted(set(recording_of(open_dataset(data)).values()))
 
 
 def train_command(threads: int) -> list[str]:
@@ -92,7 +94,9 @@ def main() -> int:
         "--negatives-extra", type=Path, action="append", default=[], metavar="DIR", help="more negatives (repeatable)"
     )
     ap.add_argument("--sim-free", type=Path, default=None, metavar="DIR", help="simulated vessel-free frames to score")
+    ap.add_argument("--mirror", action="store_true", help="score with test-time mirroring (usseg-export onnx --mirror)")
     a = ap.parse_args(argv)
+    tag = "_mirror" if a.mirror else ""
     if a.negatives_extra and not a.train_negatives:
         print("error: --negatives-extra needs --train-negatives", file=sys.stderr)
         return 2
@@ -103,10 +107,13 @@ def main() -> int:
         if d is not None and not (d / "images").is_dir():
             print(f"error: {d}: no images/ folder; give a dataset folder of vessel-free frames", file=sys.stderr)
             return 2
-    if not (a.data / "manifest.csv").is_file():
-        print(f"error: {a.data}: no manifest.csv naming recordings (is ../shared present?)", file=sys.stderr)
+    if not (a.data / "images").is_dir():
+        print(f"error: {a.data}: no images/ folder; give a dataset folder (is ../shared present?)", file=sys.stderr)
         return 2
     recs = recordings(a.data)
+    if len(recs) < 2:
+        print(f"error: {a.data}: {len(recs)} recording; a split by recording needs at least two", file=sys.stderr)
+        return 2
     folds = THREE_FOLDS if a.folds == "3" else [[r] for r in recs]
     missing = sorted({r for f in folds for r in f} - set(recs))
     if missing:
@@ -159,9 +166,10 @@ def main() -> int:
                 "--checkpoint",
                 str(final),
                 "--out",
-                str(run / "model.onnx"),
+                str(run / f"model{tag}.onnx"),
                 "--verify-data",
                 str(a.data),
+                *(["--mirror"] if a.mirror else []),
             ],
             check=True,
             stdout=subprocess.DEVNULL,
@@ -171,26 +179,26 @@ def main() -> int:
                 str(exe / "usseg-eval"),
                 "segment",
                 "--model",
-                str(run / "model.onnx"),
+                str(run / f"model{tag}.onnx"),
                 "--data",
                 str(a.data),
                 "--groups",
                 ",".join(hold),
                 "--json",
-                str(run / "heldout.json"),
+                str(run / f"heldout{tag}.json"),
                 "--no-progress",
             ],
             check=True,
             stdout=subprocess.DEVNULL,
         )
-        with open(run / "heldout_per_image.csv", newline="") as f:
+        with open(run / f"heldout{tag}_per_image.csv", newline="") as f:
             for r in csv.DictReader(f):
                 dice.setdefault(r["recording"], []).append(float(r["dice"]))
-        real = vessel_free_score(run, a.vessel_free, hold, "vessel_free_heldout") if a.vessel_free else None
+        real = vessel_free_score(run, tag, a.vessel_free, hold) if a.vessel_free else None
         if real is not None:
             free["real"].append(real)
         if a.sim_free is not None:
-            free["sim"].append(vessel_free_score(run, a.sim_free, None, "vessel_free_sim"))
+            free["sim"].append(vessel_free_score(run, tag, a.sim_free, None, "sim"))
     per = {r: float(np.mean(v)) for r, v in sorted(dice.items())}
     every = np.concatenate([np.asarray(v) for v in dice.values()])
     summary = {
@@ -201,6 +209,7 @@ def main() -> int:
         "folds": folds,
         "train_args": extra,
         "checkpoint": a.checkpoint,
+        "mirror": a.mirror,
         "negatives": (
             {
                 "vessel_free": str(a.vessel_free),
@@ -221,7 +230,7 @@ def main() -> int:
             summary[f"vessel_free_{kind}"] = pooled_false_positives(scores)
     from usseg.atomic import atomic_write_json
 
-    atomic_write_json(root / "summary.json", summary)
+    atomic_write_json(root / f"summary{tag}.json", summary)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -234,15 +243,17 @@ def main() -> int:
     ax.axhline(0.90, color="grey", ls=":", lw=0.8, label="baseline ~0.90")
     ax.set_ylim(0.6, 1.0)
     ax.set_ylabel("Dice, unseen recording")
-    ax.set_title(f"{a.name}: mean {summary['dice_mean_of_recordings']:.3f}", fontsize=9)
+    ax.set_title(
+        f"{a.name}{' (mirrored)' if a.mirror else ''}: mean {summary['dice_mean_of_recordings']:.3f}", fontsize=9
+    )
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
-    fig.savefig(root / "per_recording.png", dpi=110)
+    fig.savefig(root / f"per_recording{tag}.png", dpi=110)
     print(
         f"{a.name}: "
         + " ".join(f"{r[-7:-3]} {v:.3f}" for r, v in per.items())
         + f" | mean of recordings {summary['dice_mean_of_recordings']:.4f}, frame-weighted "
-        f"{summary['dice_frame_weighted']:.4f} -> {root / 'summary.json'}"
+        f"{summary['dice_frame_weighted']:.4f} -> {root / f'summary{tag}.json'}"
     )
     for kind in free:
         if f"vessel_free_{kind}" in summary:
@@ -268,9 +279,10 @@ def negatives_stage(a: argparse.Namespace, run: Path, hold: list[str], log_path:
     return stage / "last.pt"
 
 
-def vessel_free_score(run: Path, frames: Path, hold: list[str] | None, name: str) -> dict | None:
-    """How many of ``frames`` the fold's model reports a vessel in: those of the ``hold`` recordings (None when
-    they have none: a recording may have no room for a vessel-free view), or all of them."""
+def vessel_free_score(run: Path, tag: str, frames: Path, hold: list[str] | None, kind: str = "heldout") -> dict | None:
+    """How many of ``frames`` the fold's ``model{tag}.onnx`` reports a vessel in: those of the ``hold`` recordings
+    (None when they have none: a recording may have no room for a vessel-free view), or all of them."""
+    name = f"vessel_free_{kind}{tag}"
     groups = []
     if hold is not None:
         have = sorted(set(recording_of(open_dataset(frames)).values()) & set(hold))
@@ -279,7 +291,7 @@ def vessel_free_score(run: Path, frames: Path, hold: list[str] | None, name: str
         groups = ["--groups", ",".join(have)]
     exe = Path(sys.executable).parent
     subprocess.run(
-        [str(exe / "usseg-eval"), "segment", "--model", str(run / "model.onnx"), "--data", str(frames), *groups,
+        [str(exe / "usseg-eval"), "segment", "--model", str(run / f"model{tag}.onnx"), "--data", str(frames), *groups,
          "--json", str(run / f"{name}.json"), "--no-progress", "--track", "none"],
         check=True, stdout=subprocess.DEVNULL,
     )  # fmt: skip

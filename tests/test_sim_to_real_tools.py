@@ -330,3 +330,29 @@ def test_benchmark_mirror_scores_a_mirrored_export_and_keeps_the_plain_scores(tr
     assert read_metadata(run / "model.onnx")["test_time_mirror"] is True
     kept = {r: v["dice_mean"] for r, v in json.loads((run / "heldout.json").read_text())["per_recording"].items()}
     assert kept == plain and set(mirrored) == set(plain)  # the plain scores are not overwritten
+
+
+def test_carotid_cv_mirror_rescores_the_same_folds_into_its_own_files(tmp_path):
+    """carotid_cv --mirror: the folds already trained are exported with --mirror and scored into *_mirror files;
+    the plain summary, the plain exports and the fold checkpoints stay as they were."""
+    from usseg.inference import read_metadata
+
+    data = make_dataset(tmp_path / "d", n=12, size_hw=(32, 32), n_sweeps=2)
+    tiny = ["--", "--preset", "tiny", "--input-size", "32x32", "--batch-size", "4"]
+    cv = [sys.executable, str(ROOT / "benchmarks/carotid_cv.py"), "--name", "t", "--data", str(data)]
+    cv += ["--out", str(tmp_path / "cv"), "--folds", "loro", "--steps", "2"]
+    subprocess.run([*cv, *tiny], check=True, cwd=ROOT, capture_output=True, timeout=600)
+    root = tmp_path / "cv" / "t"
+    plain = (root / "summary.json").read_text()
+    trained = {p: p.stat().st_mtime_ns for p in [*root.glob("fold*/last.pt"), *root.glob("fold*/model.onnx")]}
+    subprocess.run([*cv, "--mirror", *tiny], check=True, cwd=ROOT, capture_output=True, timeout=600)
+    mirrored = json.loads((root / "summary_mirror.json").read_text())
+    assert (root / "summary.json").read_text() == plain and json.loads(plain)["mirror"] is False
+    assert mirrored["mirror"] is True and set(mirrored["dice_per_recording"]) == set(
+        json.loads(plain)["dice_per_recording"]
+    )
+    assert {p: p.stat().st_mtime_ns for p in trained} == trained and len(trained) == 4
+    folds = sorted(p for p in root.glob("fold*") if p.is_dir())
+    assert [read_metadata(f / "model_mirror.onnx")["test_time_mirror"] for f in folds] == [True, True]
+    assert [read_metadata(f / "model.onnx")["test_time_mirror"] for f in folds] == [False, False]
+    assert (root / "per_recording_mirror.png").is_file()
