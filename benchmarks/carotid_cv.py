@@ -112,7 +112,11 @@ def main() -> int:
         return 2
     recs = recordings(a.data)
     if len(recs) < 2:
-        print(f"error: {a.data}: {len(recs)} recording; a split by recording needs at least two", file=sys.stderr)
+        print(
+            f"error: {a.data}: {len(recs)} recording; a split by recording needs a --data folder whose manifest names "
+            "at least two (a sequence or recording column, or sweep_id)",
+            file=sys.stderr,
+        )
         return 2
     folds = THREE_FOLDS if a.folds == "3" else [[r] for r in recs]
     missing = sorted({r for f in folds for r in f} - set(recs))

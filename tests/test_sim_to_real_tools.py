@@ -235,6 +235,13 @@ def test_carotid_cv_refuses_negatives_without_a_folder(folders, args, says, tmp_
     assert not list(tmp_path.iterdir())
 
 
+def test_carotid_cv_refuses_one_recording(folders, tmp_path):
+    """A split by recording of a dataset with one recording: one line, nothing written."""
+    rc, err = run_script("benchmarks/carotid_cv.py", "--name", "x", "--data", folders["one"], "--out", tmp_path)
+    assert rc == 2 and len(err) == 1 and "names at least two" in err[0], err
+    assert not list(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize(
     ("data", "args", "says"),
     [
