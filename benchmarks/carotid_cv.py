@@ -97,6 +97,7 @@ def main() -> int:
     ap.add_argument("--mirror", action="store_true", help="score with test-time mirroring (usseg-export onnx --mirror)")
     a = ap.parse_args(argv)
     tag = "_mirror" if a.mirror else ""
+    model = f"model{tag}.onnx"
     if a.negatives_extra and not a.train_negatives:
         print("error: --negatives-extra needs --train-negatives", file=sys.stderr)
         return 2
@@ -170,7 +171,7 @@ def main() -> int:
                 "--checkpoint",
                 str(final),
                 "--out",
-                str(run / f"model{tag}.onnx"),
+                str(run / model),
                 "--verify-data",
                 str(a.data),
                 *(["--mirror"] if a.mirror else []),
@@ -183,7 +184,7 @@ def main() -> int:
                 str(exe / "usseg-eval"),
                 "segment",
                 "--model",
-                str(run / f"model{tag}.onnx"),
+                str(run / model),
                 "--data",
                 str(a.data),
                 "--groups",
@@ -198,11 +199,13 @@ def main() -> int:
         with open(run / f"heldout{tag}_per_image.csv", newline="") as f:
             for r in csv.DictReader(f):
                 dice.setdefault(r["recording"], []).append(float(r["dice"]))
-        real = vessel_free_score(run, tag, a.vessel_free, hold) if a.vessel_free else None
+        real = (
+            vessel_free_score(run, a.vessel_free, hold, f"vessel_free_heldout{tag}", model) if a.vessel_free else None
+        )
         if real is not None:
             free["real"].append(real)
         if a.sim_free is not None:
-            free["sim"].append(vessel_free_score(run, tag, a.sim_free, None, "sim"))
+            free["sim"].append(vessel_free_score(run, a.sim_free, None, f"vessel_free_sim{tag}", model))
     per = {r: float(np.mean(v)) for r, v in sorted(dice.items())}
     every = np.concatenate([np.asarray(v) for v in dice.values()])
     summary = {
@@ -283,10 +286,11 @@ def negatives_stage(a: argparse.Namespace, run: Path, hold: list[str], log_path:
     return stage / "last.pt"
 
 
-def vessel_free_score(run: Path, tag: str, frames: Path, hold: list[str] | None, kind: str = "heldout") -> dict | None:
-    """How many of ``frames`` the fold's ``model{tag}.onnx`` reports a vessel in: those of the ``hold`` recordings
-    (None when they have none: a recording may have no room for a vessel-free view), or all of them."""
-    name = f"vessel_free_{kind}{tag}"
+def vessel_free_score(
+    run: Path, frames: Path, hold: list[str] | None, name: str, model: str = "model.onnx"
+) -> dict | None:
+    """How many of ``frames`` ``run/model`` reports a vessel in: those of the ``hold`` recordings (None when they
+    have none: a recording may have no room for a vessel-free view), or all of them; kept as ``run/name.json``."""
     groups = []
     if hold is not None:
         have = sorted(set(recording_of(open_dataset(frames)).values()) & set(hold))
@@ -295,7 +299,7 @@ def vessel_free_score(run: Path, tag: str, frames: Path, hold: list[str] | None,
         groups = ["--groups", ",".join(have)]
     exe = Path(sys.executable).parent
     subprocess.run(
-        [str(exe / "usseg-eval"), "segment", "--model", str(run / f"model{tag}.onnx"), "--data", str(frames), *groups,
+        [str(exe / "usseg-eval"), "segment", "--model", str(run / model), "--data", str(frames), *groups,
          "--json", str(run / f"{name}.json"), "--no-progress", "--track", "none"],
         check=True, stdout=subprocess.DEVNULL,
     )  # fmt: skip

@@ -337,6 +337,9 @@ def test_benchmark_mirror_scores_a_mirrored_export_and_keeps_the_plain_scores(tr
     assert read_metadata(run / "model.onnx")["test_time_mirror"] is True
     kept = {r: v["dice_mean"] for r, v in json.loads((run / "heldout.json").read_text())["per_recording"].items()}
     assert kept == plain and set(mirrored) == set(plain)  # the plain scores are not overwritten
+    free = make_dataset(tmp_path / "free", n=6, size_hw=(32, 32), n_sweeps=2, empty_every=1)
+    rate = le.false_positive_rate(run, free, ["s0"], name="vessel_free_mirror")  # the mirrored model, its own file
+    assert json.loads((run / "vessel_free_mirror.json").read_text())["n_vessel_free"] == 3 and 0 <= rate <= 1
 
 
 def test_carotid_cv_mirror_rescores_the_same_folds_into_its_own_files(tmp_path):
@@ -348,6 +351,8 @@ def test_carotid_cv_mirror_rescores_the_same_folds_into_its_own_files(tmp_path):
     tiny = ["--", "--preset", "tiny", "--input-size", "32x32", "--batch-size", "4"]
     cv = [sys.executable, str(ROOT / "benchmarks/carotid_cv.py"), "--name", "t", "--data", str(data)]
     cv += ["--out", str(tmp_path / "cv"), "--folds", "loro", "--steps", "2"]
+    free = make_dataset(tmp_path / "free", n=6, size_hw=(32, 32), n_sweeps=2, empty_every=1)
+    cv += ["--vessel-free", str(free), "--sim-free", str(free)]
     subprocess.run([*cv, *tiny], check=True, cwd=ROOT, capture_output=True, timeout=600)
     root = tmp_path / "cv" / "t"
     plain = (root / "summary.json").read_text()
@@ -363,3 +368,5 @@ def test_carotid_cv_mirror_rescores_the_same_folds_into_its_own_files(tmp_path):
     assert [read_metadata(f / "model_mirror.onnx")["test_time_mirror"] for f in folds] == [True, True]
     assert [read_metadata(f / "model.onnx")["test_time_mirror"] for f in folds] == [False, False]
     assert (root / "per_recording_mirror.png").is_file()
+    assert mirrored["vessel_free_real"]["frames"] == 6 and mirrored["vessel_free_sim"]["frames"] == 12  # sim: per fold
+    assert all((f / "vessel_free_heldout_mirror.json").is_file() for f in folds)
