@@ -366,7 +366,8 @@ def plot(rows: list[dict], path: Path) -> None:
     axes[0].axhline(GOALS["one_recording"], color="k", ls="--", lw=0.7)
     axes[1].axhline(GOALS["ten_frames"], color="k", ls="--", lw=0.7)
     axes[0].set_ylabel("Dice on held-out recordings")
-    axes[0].legend(fontsize=6, loc="lower right")
+    legend_ax = axes[0] if axes[0].get_legend_handles_labels()[0] else axes[1]  # a frames-only run: the right panel
+    legend_ax.legend(fontsize=6, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
