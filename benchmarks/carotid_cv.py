@@ -52,6 +52,10 @@ THREE_FOLDS = [
 ]
 
 
+#: what to give when a split by recording finds fewer than two (label_efficiency says it too)
+TWO_RECORDINGS = "a --data folder whose manifest names at least two (a sequence or recording column, or sweep_id)"
+
+
 def recordings(data: Path) -> list[str]:
     """The dataset's recordings by the rule usseg-train's --holdout splits by (usseg.grouping)."""
     return sorted(set(recording_of(open_dataset(data)).values()))
@@ -67,8 +71,8 @@ def train_command(threads: int) -> list[str]:
     return [sys.executable, "-c", shim]
 
 
-def main() -> int:
-    argv = sys.argv[1:]
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
     extra = argv[argv.index("--") + 1 :] if "--" in argv else []
     argv = argv[: argv.index("--")] if "--" in argv else argv
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -113,11 +117,7 @@ def main() -> int:
         return 2
     recs = recordings(a.data)
     if len(recs) < 2:
-        print(
-            f"error: {a.data}: {len(recs)} recording; a split by recording needs a --data folder whose manifest names "
-            "at least two (a sequence or recording column, or sweep_id)",
-            file=sys.stderr,
-        )
+        print(f"error: {a.data}: {len(recs)} recording; a split by recording needs {TWO_RECORDINGS}", file=sys.stderr)
         return 2
     folds = THREE_FOLDS if a.folds == "3" else [[r] for r in recs]
     missing = sorted({r for f in folds for r in f} - set(recs))
@@ -317,4 +317,6 @@ def pooled_false_positives(scores: list[dict]) -> dict:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from usseg.cli_util import run_cli  # a bad dataset folder is one line, not a traceback
+
+    raise SystemExit(run_cli(main, sys.argv[1:]))

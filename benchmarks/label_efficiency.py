@@ -57,7 +57,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from carotid_cv import DEFAULT_DATA, train_command, vessel_free_score  # benchmarks/ is the script's folder
+from carotid_cv import (  # benchmarks/ is the script's folder
+    DEFAULT_DATA,
+    TWO_RECORDINGS,
+    train_command,
+    vessel_free_score,
+)
 
 from usseg.atomic import atomic_write_json, atomic_write_text
 from usseg.cli_util import run_cli
@@ -382,7 +387,7 @@ def recordings_of(data: Path) -> dict[str, list[str]]:
     if len(recs) < 2:
         raise UsageError(
             f"{data}: {len(recs)} recording; the benchmark trains on some recordings and scores the others, so give "
-            "a --data folder whose manifest names at least two (a sequence or recording column, or sweep_id)"
+            + TWO_RECORDINGS
         )
     for v in recs.values():
         v.sort(key=natural_key)

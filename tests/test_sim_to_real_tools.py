@@ -242,6 +242,14 @@ def test_carotid_cv_refuses_one_recording(folders, tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+def test_carotid_cv_refuses_a_folder_that_is_not_a_dataset(tmp_path):
+    """images/ without masks/: the dataset reader's one line, exit 2, nothing written."""
+    (tmp_path / "d" / "images").mkdir(parents=True)
+    rc, err = run_script("benchmarks/carotid_cv.py", "--name", "x", "--data", tmp_path / "d", "--out", tmp_path / "o")
+    assert rc == 2 and len(err) == 1 and "missing masks/ folder" in err[0], err
+    assert not (tmp_path / "o").exists()
+
+
 @pytest.mark.parametrize(
     ("data", "args", "says"),
     [
