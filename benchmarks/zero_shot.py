@@ -2,7 +2,7 @@
 
     python benchmarks/zero_shot.py [--data DIR] [--out outputs/zero_shot] [--seeds 0,1,2] [--ensemble K]
         [--checkpoint best.pt|last.pt|last.pt:optimiser] [--frames 1600] [--frames-per-sweep 8] [--steps 800] [--sim-seed 11]
-        [--weight-ema DECAY] [--mirror] [--vessel-free DIR] [--torch-threads N] [-- extra usseg-data simulate options]
+        [--weight-ema DECAY] [--mirror] [--curve] [--vessel-free DIR] [--torch-threads N] [-- extra usseg-data simulate options]
 
 The first two stages of ``scripts/train_carotid.sh``: its simulated neck views (``NECK``, the same options;
 ``--frames`` of them, ``--frames-per-sweep`` per scene (8), ``--sim-seed``, 10 % beside the artery), then
@@ -29,7 +29,9 @@ pick a step that is far worse on real ones. ``--checkpoint last.pt:optimiser`` s
 the weights it averages, from one training. ``--mirror`` scores each model with test-time mirroring
 (``usseg-export onnx --mirror``: the mean of the net on the frame and on its left-right flip), from the same
 trainings, into files with a further ``_mirror`` suffix. ``model.onnx`` in a seed's folder is the export scored
-last.
+last. ``--curve`` has each training keep its model every 100 steps (``usseg-train --keep-every``) and scores
+every one of them: the real-data Dice along the schedule, per seed (``curve.md``, ``curve.json``,
+``zero_shot_curve.png``), which shows how much of one seed's number is the step it happened to stop at.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from usseg.atomic import atomic_write_json, atomic_write_text
 from usseg.cli_util import run_cli
 from usseg.errors import UsageError
 from usseg.train.checkpoint import load_checkpoint, save_checkpoint
+from usseg.train.trainer import snapshots
 
 # scripts/train_carotid.sh's NECK array (tests/test_sim_to_real_tools.py checks that the two agree)
 NECK = ["--scene", "neck", "--appearance", "scanner", "--workers", "2", "--radius-mm", "2.5:5.5", "--gain-db=-20:4",
@@ -79,15 +82,21 @@ def simulate(out: Path, frames: int, seed: int, extra: list[str], per_sweep: int
     return out
 
 
-def pretrain(run: Path, sim: Path, steps: int, seed: int, threads: int, weight_ema: float = 0.0) -> None:
+CURVE_EVERY = 100  # --curve: a snapshot at every validation of the pre-training
+
+
+def pretrain(
+    run: Path, sim: Path, steps: int, seed: int, threads: int, weight_ema: float = 0.0, curve: bool = False
+) -> None:
     if steps_done(run) >= steps:
         return
     resume = ["--resume"] if (run / "last.pt").exists() else []
     ema = ["--weight-ema", str(weight_ema)] if weight_ema else []
+    ema += ["--keep-every", str(CURVE_EVERY)] if curve else []
     with open(run.parent / f"{run.name}_train.log", "a") as log:
         subprocess.run(
             [*train_command(threads), "--data", str(sim), "--out", str(run), "--max-steps", str(steps),
-             "--val-every", "100", "--seed", str(seed), "--no-progress", *ema, *resume],
+             "--val-every", str(CURVE_EVERY), "--seed", str(seed), "--no-progress", *ema, *resume],
             check=True, stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip
 
@@ -141,6 +150,69 @@ def scored_row(folder: Path, tag: str, seed: int | list[int], members: list[Path
     row = seed_row(seed, dice, free, seconds / 60)
     atomic_write_json(folder / f"zero_shot{tag}.json", row)
     return row
+
+
+def curve_of(run: Path, a) -> dict[int, dict[str, float]]:
+    """Dice per recording of every snapshot of ``run`` (``--curve``), by step; each is scored once and kept as
+    ``run/curve/stepNNNNNN/dice{_mirror}.json``."""
+    kept = snapshots(run)
+    if not kept:
+        raise UsageError(f"{run}: its training kept no snapshots (it ran without --curve); use a new --out for --curve")
+    suffix = "_mirror" if a.mirror else ""
+    curve = {}
+    for step, path in kept.items():
+        folder = run / "curve" / path.stem
+        done = folder / f"dice{suffix}.json"
+        if not done.is_file():
+            folder.mkdir(parents=True, exist_ok=True)
+            dice = score(
+                folder, a.data, a.data, None, checkpoint=str(path.resolve()), name=f"real{suffix}", mirror=a.mirror
+            )
+            atomic_write_json(done, dice)
+            (folder / "model.onnx").unlink(missing_ok=True)  # the snapshot stays; 6 MB per export is not worth keeping
+        curve[step] = json.loads(done.read_text())
+    return curve
+
+
+def curve_md(curves: dict[int, dict[int, dict[str, float]]]) -> str:
+    """Per seed and step: Dice per recording, mean, worst; then the mean over seeds at each step."""
+    first = next(iter(next(iter(curves.values())).values()))
+    recs = list(first)
+    lines = ["| seed | step | " + " / ".join(short(r) for r in recs) + " | mean of recordings | worst |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for seed, curve in curves.items():
+        for step, dice in curve.items():
+            v = list(dice.values())
+            lines.append(f"| {seed} | {step} | " + " / ".join(f"{dice[r]:.3f}" for r in recs)
+                         + f" | {np.mean(v):.3f} | {min(v):.3f} |")  # fmt: skip
+    steps = sorted(set.intersection(*(set(c) for c in curves.values())))
+    lines += ["", "| step | " + " | ".join(map(str, steps)) + " |", "|---|" + "---|" * len(steps)]
+    means = [np.mean([np.mean(list(c[s].values())) for c in curves.values()]) for s in steps]
+    lines.append("| mean over seeds | " + " | ".join(f"{m:.3f}" for m in means) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_curve(curves: dict[int, dict[int, dict[str, float]]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), sharey=True)
+    for ax, (what, stat) in zip(axes, (("mean of recordings", np.mean), ("worst recording", np.min))):
+        for seed, curve in curves.items():
+            ax.plot(
+                list(curve), [stat(list(d.values())) for d in curve.values()], marker="o", ms=3, label=f"seed {seed}"
+            )
+        ax.axhline(GOALS["mean" if stat is np.mean else "worst"], color="k", ls="--", lw=0.8, label="goal")
+        ax.set_xlabel("pre-training step")
+        ax.set_title(f"zero-shot Dice along the schedule: {what}", fontsize=9)
+        ax.set_ylim(0, 1)
+    axes[0].set_ylabel("Dice on the real recordings")
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def table_md(rows: list[dict]) -> str:
@@ -232,6 +304,12 @@ def main(argv: list[str]) -> int:
         "--weight-ema", type=float, default=0.0, metavar="DECAY", help="usseg-train --weight-ema (default 0: off)"
     )
     ap.add_argument("--mirror", action="store_true", help="score with test-time mirroring (usseg-export onnx --mirror)")
+    ap.add_argument(
+        "--curve",
+        action="store_true",
+        help=f"keep a snapshot of each training every {CURVE_EVERY} steps and score them all: Dice along the "
+        "schedule per seed (curve.md, curve.json, zero_shot_curve.png; _mirror with --mirror)",
+    )
     a = ap.parse_args(argv)
     seeds = parse_seeds(a.seeds)
     groups = ensembles_of(seeds, a.ensemble)
@@ -251,7 +329,8 @@ def main(argv: list[str]) -> int:
         raise UsageError(f"--vessel-free {a.vessel_free}: no images/ folder; make one with usseg-data vessel-free")
     plan = {"frames": a.frames, "steps": a.steps, "sim_seed": a.sim_seed, "neck": NECK, "simulate_args": extra,
             "data": str(a.data), **({"weight_ema": a.weight_ema} if a.weight_ema else {}),
-            **({"frames_per_sweep": a.frames_per_sweep} if a.frames_per_sweep != 8 else {})}  # fmt: skip
+            **({"frames_per_sweep": a.frames_per_sweep} if a.frames_per_sweep != 8 else {}),
+            **({"curve_every": CURVE_EVERY} if a.curve else {})}  # fmt: skip
     a.out.mkdir(parents=True, exist_ok=True)
     plan_path = a.out / "plan.json"
     if plan_path.is_file() and json.loads(plan_path.read_text()) != plan:
@@ -269,7 +348,7 @@ def main(argv: list[str]) -> int:
         todo = f"{a.steps} steps of pre-training" if steps_done(run) < a.steps else f"scoring its {a.checkpoint}"
         print(f"[{k}/{len(seeds)}] seed {seed}: {todo} ...", flush=True)
         t0 = time.perf_counter()
-        pretrain(run, sim, a.steps, seed, a.torch_threads, a.weight_ema)
+        pretrain(run, sim, a.steps, seed, a.torch_threads, a.weight_ema, a.curve)
         row = scored_row(run, tag, seed, None, a, time.perf_counter() - t0)
         rows.append(row)
         print(
@@ -296,6 +375,15 @@ def main(argv: list[str]) -> int:
     atomic_write_text(outs[1], table_md(rows))
     plot(rows, outs[2])
     print(table_md(rows) + "-> " + ", ".join(map(str, outs)))
+    if a.curve:
+        suffix = "_mirror" if a.mirror else ""
+        print(f"scoring the snapshots of {len(seeds)} trainings ...", flush=True)
+        curves = {seed: curve_of(a.out / f"pre_s{seed}", a) for seed in seeds}
+        couts = [a.out / f"curve{suffix}.json", a.out / f"curve{suffix}.md", a.out / f"zero_shot_curve{suffix}.png"]
+        atomic_write_json(couts[0], {str(s): {str(k): v for k, v in c.items()} for s, c in curves.items()})
+        atomic_write_text(couts[1], curve_md(curves))
+        plot_curve(curves, couts[2])
+        print(curve_md(curves) + "-> " + ", ".join(map(str, couts)))
     return 0
 
 

@@ -328,6 +328,34 @@ def test_zero_shot_scores_the_optimisers_weights_of_a_weight_ema_run(train_cli, 
         zs.checkpoint_file(tmp_path / "plain", zs.OPTIMISER)
 
 
+def test_zero_shot_curve_scores_every_snapshot_once(train_cli, tmp_path):
+    """--curve: every snapshot a pre-training kept is scored on the real recordings once (a rerun reads the kept
+    scores back), tabled per seed and step and plotted; a training that kept none is refused in one line."""
+    import argparse
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import zero_shot as zs
+
+    from usseg.errors import UsageError
+
+    data = make_dataset(tmp_path / "d", n=16, size_hw=(32, 32), n_sweeps=2)
+    tiny = ["--data", data, "--preset", "tiny", "--input-size", "32x32", "--batch-size", 4, "--no-progress"]
+    assert train_cli([*tiny, "--out", tmp_path / "pre_s0", "--max-steps", 4, "--val-every", 2, "--keep-every", 2]) == 0
+    assert train_cli([*tiny, "--out", tmp_path / "plain", "--max-steps", 2]) == 0
+    a = argparse.Namespace(data=data, mirror=False)
+    curve = zs.curve_of(tmp_path / "pre_s0", a)
+    assert list(curve) == [2, 4] and all(set(d) == {"s0", "s1"} for d in curve.values())
+    kept = tmp_path / "pre_s0" / "curve" / "step000004" / "dice.json"
+    kept.write_text(json.dumps({"s0": 0.25, "s1": 0.75}))  # a rerun reads the kept score, it does not rescore
+    assert zs.curve_of(tmp_path / "pre_s0", a)[4] == {"s0": 0.25, "s1": 0.75}
+    table = zs.curve_md({0: zs.curve_of(tmp_path / "pre_s0", a)})
+    assert "| 0 | 4 | 0.250 / 0.750 | 0.500 | 0.250 |" in table
+    zs.plot_curve({0: curve}, tmp_path / "curve.png")
+    assert (tmp_path / "curve.png").stat().st_size > 0
+    with pytest.raises(UsageError, match="kept no snapshots"):
+        zs.curve_of(tmp_path / "plain", a)
+
+
 def test_benchmark_mirror_scores_a_mirrored_export_and_keeps_the_plain_scores(train_cli, tmp_path):
     """label_efficiency / zero_shot --mirror: the same training, exported with --mirror, scored into its own file."""
     sys.path.insert(0, str(ROOT / "benchmarks"))

@@ -160,6 +160,27 @@ def test_frame_split_option(train_cli, data, tmp_path):
     assert split["mode"] == "frame" and len(split["val"]) == round(0.1 * 24)
 
 
+def test_keep_every_keeps_the_model_of_those_steps(train_cli, data, tmp_path, capsys):
+    """--keep-every N: RUN/snapshots/ holds the delivered model of every N-th step, without the training state,
+    and loads as a checkpoint; N must be a multiple of --val-every (snapshots are taken at checkpoints)."""
+    from usseg.train.checkpoint import load_checkpoint
+    from usseg.train.trainer import snapshots
+
+    common = ["--data", data, "--val-every", 2, "--final-decay", "0", "--seed", 2, *TINY]
+    assert train_cli([*common, "--out", tmp_path / "kept", "--max-steps", 6, "--keep-every", 4]) == 0
+    assert train_cli([*common, "--out", tmp_path / "short", "--max-steps", 4]) == 0
+    kept = snapshots(tmp_path / "kept")
+    assert list(kept) == [4] and snapshots(tmp_path / "short") == {}
+    snap, short = load_checkpoint(kept[4]), torch.load(tmp_path / "short" / "last.pt", weights_only=True)
+    assert snap["step"] == 4 and "optimizer" not in snap and "model_config" in snap
+    assert all(torch.equal(snap["model"][k], short["model"][k]) for k in short["model"])
+    capsys.readouterr()
+    assert train_cli([*common, "--out", tmp_path / "bad", "--max-steps", 6, "--keep-every", 3]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "multiple of --val-every" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "bad").exists()
+
+
 def test_weight_ema_delivers_the_average_and_trains_as_without(train_cli, data, tmp_path):
     """--weight-ema: train_model is what the same run without it gives, model is the moving average of
     the optimiser's weights (d ramped as min(D, (1+k)/(10+k))), and --resume continues both."""

@@ -113,6 +113,13 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument(
         "--val-every", type=int, default=D.val_every, help="validate + checkpoint every N steps (0: every epoch)"
     )
+    o.add_argument(
+        "--keep-every",
+        type=int,
+        default=D.keep_every,
+        metavar="N",
+        help="also keep the model of every N-th step in RUN/snapshots/ (a multiple of --val-every; default 0: off)",
+    )
     o.add_argument("--seed", type=int, default=D.seed)
     o.add_argument("--device", default=D.device, choices=DEVICES)
     o.add_argument("--no-amp", action="store_true", help="disable mixed precision on CUDA")
@@ -168,6 +175,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         loss=args.loss,
         final_decay=args.final_decay,
         weight_ema=args.weight_ema,
+        keep_every=args.keep_every,
         epochs=args.epochs,
         max_steps=args.max_steps,
         max_minutes=args.max_minutes,

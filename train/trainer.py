@@ -76,13 +76,25 @@ from .data import (
 )
 
 # Fields that may change between a run and its --resume (run length, logistics).
-RESUMABLE_CHANGES = {"out", "epochs", "max_steps", "max_minutes", "workers", "val_every", "device", "progress"}
+RESUMABLE_CHANGES = {
+    "out",
+    "epochs",
+    "max_steps",
+    "max_minutes",
+    "workers",
+    "val_every",
+    "keep_every",
+    "device",
+    "progress",
+}
 # What a stored config that predates an option stands for, where that is not the option's
 # default: runs before --final-decay (default 0.2) had no final decay.
 LEGACY_VALUES = {"final_decay": 0.0}
 SPLITS = ("group", "frame", "dataset")
 DEVICES = ("auto", "cpu", "cuda")
 LOG_COLUMNS = ["step", "epoch", "wall_s", "lr", "train_loss", "train_loss_ema", "val_loss", "val_dice"]
+SNAPSHOTS = "snapshots"  # --keep-every's folder in a run
+TRAINING_STATE = ("train_model", "optimizer", "scheduler", "scaler", "torch_rng")  # what a snapshot leaves out
 RUN_FILES = ("last.pt", "best.pt", "config.json", "split.json", "log.csv", "loss.png", "augment_preview.png")
 
 
@@ -128,6 +140,10 @@ class TrainConfig:
     max_steps: int = 0  # 0: no step limit
     max_minutes: float = 0.0  # 0: no time limit
     val_every: int = 0  # 0: validate at the end of every epoch
+    # also keep the delivered model of each checkpoint whose step is a multiple of this, as
+    # snapshots/stepNNNNNN.pt (model only): on simulation-only runs the real-data Dice moves by up to
+    # +-0.2 between checkpoints 100 steps apart (README, zero-shot), which only such snapshots show. 0: off
+    keep_every: int = 0
     val_fraction: float = 0.1
     split: str = "group"
     holdout: tuple[str, ...] = ()
@@ -194,6 +210,12 @@ class TrainConfig:
                 "must be finite and >= 0 (0: no limit)",
             ),
             ("val_every", self.val_every >= 0, "must be >= 0 (0: at the end of every epoch)"),
+            (
+                "keep_every",
+                self.keep_every == 0
+                or (self.keep_every >= 1 and self.val_every and self.keep_every % self.val_every == 0),
+                "must be 0 (off) or a multiple of --val-every (snapshots are taken at checkpoints)",
+            ),
             ("val_fraction", 0 < self.val_fraction < 1, "must be within (0, 1)"),
             ("split", self.split in SPLITS, f"must be one of {', '.join(SPLITS)}"),
             ("seed", self.seed >= 0, "must be >= 0"),
@@ -701,6 +723,9 @@ class Trainer:
             self._save(self.out / "best.pt", ckpt)
         self._save(self.out / "last.pt", ckpt)
         self._saved_step = s.step
+        if self.cfg.keep_every and s.step % self.cfg.keep_every == 0:
+            (self.out / SNAPSHOTS).mkdir(exist_ok=True)
+            self._save(snapshot_path(self.out, s.step), {k: v for k, v in ckpt.items() if k not in TRAINING_STATE})
         self.log(
             f"step {s.step:6d} epoch {s.epoch:3d} {s.wall_s:7.1f}s lr {lr:.1e} "
             f"train {train_loss:.4f} val {val_loss:.4f} dice {val_dice:.4f}{' *' if improved else ''}"
@@ -818,6 +843,21 @@ class Trainer:
         except ImportError:  # tensorboard is optional at runtime
             return None
         return SummaryWriter(str(self.out / "tb"), purge_step=self.state.step + 1 if self.resume else None)
+
+
+def snapshot_path(run: Path, step: int) -> Path:
+    """Where ``--keep-every`` keeps the model of ``step`` (a checkpoint without the training state)."""
+    return run / SNAPSHOTS / f"step{step:06d}.pt"
+
+
+def snapshots(run: Path) -> dict[int, Path]:
+    """The snapshots a run kept, by step (empty without ``--keep-every``)."""
+    found = {}
+    for path in (run / SNAPSHOTS).glob("step*.pt"):
+        digits = path.stem[len("step") :]
+        if digits.isdigit():
+            found[int(digits)] = path
+    return dict(sorted(found.items()))
 
 
 def read_log_rows(path: Path, up_to_step: int) -> list[list[str]]:
