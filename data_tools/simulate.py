@@ -84,6 +84,15 @@ class SimConfig:
     reverberation_db: tuple | None = None
     # share of neck sweeps whose subcutaneous fat is dark lobules between thin septa (usseg.phantom.fat_lobules)
     fat_lobule_rate: float = 0.0
+    # with wall_contrast "tissue": every vessel wall's echogenicity over its tissue's, LO:HI (None: 0.5-3 for
+    # the carotid, 0.5-2 for the jugular, 0.7-3 for small vessels). Beside the lumen, where no wall is
+    # specular, real carotids rise to the tissue's grey without a brighter rim; the 0.5-3 walls peak at twice
+    # the tissue's grey there (benchmarks/sim_vs_real.py)
+    wall_ratio: tuple | None = None
+    # how fast a vessel wall's specular echo fades as its normal turns from the beam, |cos|^n, n LO:HI drawn per
+    # scene (None: 4, which lights the wall up to ~60 deg off the beam: a ring). Where the carotid's edge faces
+    # 45-70 deg off the beam, real frames rise to the tissue's grey with no rim; n = 4 peaks at twice it there
+    wall_specular_exponent: tuple | None = None
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -149,6 +158,15 @@ def check_config(cfg: SimConfig) -> None:
         (-60.0, -10.0),
         "of the direct echo (a probe face and skin reflect a few percent of the power at most)",
     )
+    se = cfg.wall_specular_exponent
+    if se is not None and not 1.0 <= se[0] <= se[1] <= 200.0:
+        raise UsageError(f"--wall-specular-exponent {se[0]:g}:{se[1]:g}: must lie within 1..200 (|cos|^n)")
+    wr = cfg.wall_ratio
+    if wr is not None and (cfg.wall_contrast != "tissue" or not 0.05 <= wr[0] <= wr[1] <= 5.0):
+        raise UsageError(
+            f"--wall-ratio {wr[0]:g}:{wr[1]:g}: needs --wall-contrast tissue and must lie within 0.05..5 "
+            "(the wall's echogenicity over its tissue's)"
+        )
     _check_db_range("--lumen-echo-db", cfg.lumen_echo_db, (-80.0, -6.0),
                     "of the gel (a lumen as bright as the tissue around it is no lumen)")  # fmt: skip
 
@@ -287,7 +305,11 @@ def plan_sweep(cfg: SimConfig, sweep: int) -> tuple[Phantom, AcquisitionSettings
     else:
         layers = random_layers(rng, settings.depth_mm) if anatomy else ()
     if cfg.wall_contrast == "tissue" and layers:  # own stream: the default scenes stay as they were
-        vessels = list(walls_in_their_tissue(np.random.default_rng([cfg.seed, sweep, 29]), tuple(vessels), layers))
+        wrng = np.random.default_rng([cfg.seed, sweep, 29])
+        vessels = list(walls_in_their_tissue(wrng, tuple(vessels), layers, cfg.wall_ratio))
+    if cfg.wall_specular_exponent is not None:  # own stream
+        n = _u(np.random.default_rng([cfg.seed, sweep, 53]), cfg.wall_specular_exponent)
+        vessels = [replace(v, wall_specular_exponent=n) for v in vessels]
     phantom = Phantom(
         vessels=tuple(vessels),
         surface=surface,
@@ -577,6 +599,22 @@ def add_parser(sub) -> None:
     ):  # fmt: skip
         p.add_argument(f"--{flag}", type=lambda s, f=flag: parse_range(s, f), default=None, help=text)
     p.add_argument(
+        "--wall-ratio",
+        type=lambda s: parse_range(s, "wall-ratio"),
+        default=None,
+        metavar="LO:HI",
+        help="with --wall-contrast tissue: every vessel wall's echogenicity over its tissue's, drawn per vessel "
+        "(default 0.5:3 for the carotid, 0.5:2 for the jugular, 0.7:3 for small vessels)",
+    )
+    p.add_argument(
+        "--wall-specular-exponent",
+        type=lambda s: parse_range(s, "wall-specular-exponent"),
+        default=None,
+        metavar="LO:HI",
+        help="vessel walls' specular echo falls as |cos|^n of the angle to the beam, n drawn per scene (default "
+        "4: the wall shines all round; e.g. 16:64 leaves the sides dark, as in vivo)",
+    )
+    p.add_argument(
         "--fat-lobule-rate",
         type=float,
         default=0.0,
@@ -619,6 +657,8 @@ def _cmd(a) -> int:
         lumen_echo_db=a.lumen_echo_db,
         reverberation_db=a.reverberation_db,
         fat_lobule_rate=a.fat_lobule_rate,
+        wall_ratio=a.wall_ratio,
+        wall_specular_exponent=a.wall_specular_exponent,
     )
     m = run(cfg, a.out, workers=a.workers, shard=a.shard, progress=not a.quiet)
     if m is not None:

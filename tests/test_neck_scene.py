@@ -186,3 +186,42 @@ def test_lumen_fat_and_reverberation_options_out_of_range_are_one_line(tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--reverberation-db -30:-5" in err[0]
     assert not (tmp_path / "c").exists() or not any((tmp_path / "c").iterdir())
+
+
+def test_wall_specular_exponent_changes_only_the_walls_lobe_and_is_checked(tmp_path, data_cli, capsys):
+    """--wall-specular-exponent draws one n per scene from its own stream: the scene, the probe path and every
+    other wall property stay as they were; out-of-range values are one line before anything is written."""
+    base = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
+    sharp = replace(base, wall_specular_exponent=(16.0, 64.0))
+    drawn = []
+    for k in range(8):
+        a, sa, pa, _ = plan_sweep(base, k)
+        b, sb, pb, _ = plan_sweep(sharp, k)
+        assert sa == sb and repr(pa) == repr(pb) and a.layers == b.layers and a.tissue == b.tissue
+        assert [replace(v, wall_specular_exponent=4.0) for v in b.vessels] == list(a.vessels)
+        assert {v.wall_specular_exponent for v in a.vessels} == {4.0}
+        assert len({v.wall_specular_exponent for v in b.vessels}) == 1  # one lobe per scene
+        drawn.append(b.vessels[0].wall_specular_exponent)
+    assert 16.0 <= min(drawn) and max(drawn) <= 64.0 and np.ptp(drawn) > 5.0
+    args = ["simulate", "--n", "2", "--scene", "neck", "--quiet"]
+    for bad in (["--wall-specular-exponent", "0.5:4"], ["--wall-ratio", "0.2:1"]):  # wall ratio needs tissue walls
+        assert data_cli([*args, *bad, "--out", tmp_path / "x"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and bad[0] in err[0] and not (tmp_path / "x").exists()
+
+
+def test_wall_ratio_sets_every_walls_contrast_to_its_tissue():
+    from usseg.phantom import region_echogenicity
+
+    base = SimConfig(
+        n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3,
+        wall_contrast="tissue",
+    )  # fmt: skip
+    faint = replace(base, wall_ratio=(0.3, 0.6))
+    for k in range(6):
+        a, _, pa, _ = plan_sweep(base, k)
+        b, _, pb, _ = plan_sweep(faint, k)
+        assert repr(pa) == repr(pb) and a.layers == b.layers
+        for v in b.vessels:
+            x, y, z = v.points[len(v.points) // 2]
+            assert 0.3 - 1e-9 <= v.wall_echogenicity / region_echogenicity(b.layers, x, y, z) <= 0.6 + 1e-9

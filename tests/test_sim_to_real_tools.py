@@ -406,3 +406,37 @@ def test_carotid_cv_mirror_rescores_the_same_folds_into_its_own_files(tmp_path):
     assert (root / "per_recording_mirror.png").is_file()
     assert mirrored["vessel_free_real"]["frames"] == 6 and mirrored["vessel_free_sim"]["frames"] == 12  # sim: per fold
     assert all((f / "vessel_free_heldout_mirror.json").is_file() for f in folds)
+
+
+def test_sim_vs_real_measures_enhancement_walls_and_the_edge_profile():
+    """The statistics of a drawn frame: a dark disc in grey tissue with a bright box under it."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import sim_vs_real as svr
+
+    image = np.full((256, 256), 40, np.uint8)
+    blob = np.zeros((256, 256), np.uint8)
+    cv2.circle(blob, (128, 100), 20, 1, -1)
+    ys, xs = np.nonzero(blob)
+    h = ys.max() + 1 - ys.min()
+    image[ys.max() + 1 : ys.max() + 1 + h, xs.min() : xs.max() + 1] = 120  # posterior enhancement
+    image[blob > 0] = 10
+    s = svr.frame_stats(image, blob)
+    assert s["lumen_grey"] == 10 and s["beside_grey"] == 40 and s["bottom_wall_grey"] == 120
+    assert s["enhancement"] == pytest.approx(120 / 41)
+    prof = dict(zip(svr.PROFILE_PX.tolist(), svr.edge_profile(image, blob)))
+    assert prof[-3] == prof[0] == 10 and prof[1] == prof[5] == 40  # sideways: no box there
+    assert svr.largest_blob(np.zeros((8, 8), np.uint8)) is None
+
+
+def test_sim_vs_real_writes_its_table_and_refuses_unlabelled_folders(tmp_path):
+    a = make_dataset(tmp_path / "a", n=6, size_hw=(64, 64), n_sweeps=2)
+    empty = make_dataset(tmp_path / "e", n=4, size_hw=(64, 64), n_sweeps=2, empty_every=1)
+    out = tmp_path / "out"
+    rc, err = run_script("benchmarks/sim_vs_real.py", "--sim", a, "--real", a, "--out", out)
+    assert rc == 0, err
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["real"] == stats["sim"] and stats["sim"]["frames"] == 6
+    assert (out / "edge_profile.png").stat().st_size > 0 and "enhancement" in (out / "table.md").read_text()
+    for args, says in (([empty, a], "holds a labelled vessel"), ([tmp_path / "none", a], "no images/ folder")):
+        rc, err = run_script("benchmarks/sim_vs_real.py", "--sim", args[0], "--real", args[1], "--out", tmp_path / "o2")
+        assert rc == 2 and len(err) == 1 and says in err[0], err

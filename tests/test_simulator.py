@@ -1,5 +1,6 @@
 """Behaviour of the B-mode simulator that users and the later stages rely on."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -191,6 +192,35 @@ def test_lumen_contrast_enhancement_and_wall_anisotropy():
     assert (
         abs(m["posterior_enhancement_db"]) < 2.5 and m["wall_proximal_distal_db"] < big["wall_proximal_distal_db"] - 6
     )
+
+
+def test_wall_specular_exponent_darkens_the_walls_sides_not_its_top():
+    """A sharper specular lobe (|cos|^32 instead of ^4) leaves the wall facing the beam as bright and removes
+    the rim where the wall is 30-60 deg off the beam; the lumen mask does not change."""
+    from dataclasses import replace
+
+    def rim(n):
+        v = replace(
+            Vessel.straight((0, -100, -20.0), (0, 100, -20.0), 6.0), wall_echogenicity=1.0, wall_specular_exponent=n
+        )
+        f = Simulator(Phantom(vessels=(v,), tissue=HOMO, seed=2), Effects(texture=False)).render(pose(), ST, 0.0)
+        m = f.mask.astype(np.uint8)
+        band = (cv2.dilate(m, np.ones((3, 3), np.uint8)) > 0) & (m == 0)  # the first pixels outside
+        vv, uu = np.nonzero(m)
+        yy, xx = np.mgrid[: m.shape[0], : m.shape[1]]
+        off_beam = np.degrees(np.arctan2(np.abs(xx - uu.mean()), np.abs(yy - vv.mean())))  # 0: above or below
+        grey = f.image.astype(float)
+        return (
+            grey[band & (off_beam < 15) & (yy < vv.mean())].mean(),
+            grey[band & (off_beam > 30) & (off_beam < 60)].mean(),
+            m,
+        )
+
+    top4, side4, m4 = rim(4.0)
+    top32, side32, m32 = rim(32.0)
+    assert np.array_equal(m4, m32)
+    assert abs(top32 - top4) < 0.1 * top4  # the wall facing the beam: the same specular echo
+    assert side32 < side4 - 15  # the sides: the rim is gone
 
 
 def test_bubble_casts_a_shadow():

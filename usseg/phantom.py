@@ -111,6 +111,9 @@ class Vessel:
     wall_thickness_mm: float = 0.8
     wall_echogenicity: float = 3.0  # diffuse wall backscatter relative to the gel
     wall_reflectivity: float = 0.12  # specular amplitude reflection (latex/gel: 0.02-0.2)
+    # the specular echo falls as |cos|^n of the angle between the wall's normal and the beam: 4 lights the
+    # wall up to ~60 deg off the beam (a ring); in vivo the carotid's sides stay dark (README, sim vs real)
+    wall_specular_exponent: float = 4.0
     compliance: float = 1.0  # how easily it flattens under probe pressure (veins > 1)
     name: str = "vessel"
     is_target: bool = True
@@ -422,8 +425,11 @@ WALL_IN_TISSUE = {"target": (0.5, 3.0), "jugular": (0.5, 2.0)}  # wall / tissue 
 WALL_IN_TISSUE_OTHER = (0.7, 3.0)  # small vessels
 
 
-def walls_in_their_tissue(rng: np.random.Generator, vessels: tuple, layers: tuple) -> tuple:
-    """Vessels whose diffuse wall is 0.5-3x as echogenic as the tissue around them instead of 1-3x the gel's.
+def walls_in_their_tissue(
+    rng: np.random.Generator, vessels: tuple, layers: tuple, ratio: tuple[float, float] | None = None
+) -> tuple:
+    """Vessels whose diffuse wall is 0.5-3x as echogenic as the tissue around them instead of 1-3x the gel's
+    (``ratio``: LO-HI for every vessel instead of WALL_IN_TISSUE's ranges by vessel).
 
     In vivo a carotid in dark muscle is often ringless: only its specular top and bottom walls show, and the
     lumen is barely darker than the tissue beside it (real recording 0024). Walls drawn relative to the gel are
@@ -431,7 +437,7 @@ def walls_in_their_tissue(rng: np.random.Generator, vessels: tuple, layers: tupl
     out = []
     for v in vessels:
         x, y, z = v.points[len(v.points) // 2]
-        lo, hi = WALL_IN_TISSUE.get(v.name, WALL_IN_TISSUE_OTHER)
+        lo, hi = ratio or WALL_IN_TISSUE.get(v.name, WALL_IN_TISSUE_OTHER)
         factor = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
         out.append(replace(v, wall_echogenicity=factor * region_echogenicity(layers, x, y, z)))
     return tuple(out)

@@ -67,6 +67,7 @@ class Vessels(NamedTuple):
     wall_ratio: np.ndarray  # (V,) wall thickness / mean radius
     wall_echo: np.ndarray  # (V,) diffuse wall backscatter amplitude relative to the tissue
     wall_refl: np.ndarray  # (V,) specular amplitude reflection of the wall interfaces
+    wall_spec_n: np.ndarray  # (V,) its fall with the angle to the beam: |cos|^n
     box: np.ndarray  # (V, 4) int64 pixel bounding box u0, u1, v0, v1 (empty when u0 > u1)
     max_radius_mm: np.ndarray  # (V,) largest lumen radius
 
@@ -709,7 +710,7 @@ def _row_vessels(
     near_u: np.ndarray,
 ):
     """Lumen and wall of every vessel, mixed into the elevation samples' amplitudes
-    ``wk`` [sample, u]; specular lines (R |cos|^4 to the beam) and grazing-edge
+    ``wk`` [sample, u]; specular lines (R |cos|^n to the beam) and grazing-edge
     loss on both wall interfaces; the normalised radius for the masks."""
     qx, qy, qz, inside = pts.qx, pts.qy, pts.qz, pts.inside
     R = grid.rot
@@ -732,6 +733,7 @@ def _row_vessels(
         flat = ves.flat[k]
         widen = ves.widen[k]
         refl = ves.wall_refl[k]
+        spec_n = ves.wall_spec_n[k]
         wecho = ves.wall_echo[k]
         lo_k = lo[k]
         hi_k = hi[k]
@@ -810,7 +812,8 @@ def _row_vessels(
             cosb = abs(gzp) / (math.sqrt(gx * gx + gy * gy + gz * gz) + 1e-12)  # normal against the beam
             isb = 1.0 / sb
             w = _line_weight(d1 * isb, isb, dz) + _line_weight(d2 * isb, isb, dz)
-            spec[u] += refl * cosb**4 * w * 120.0
+            lobe = cosb**4 if spec_n == 4.0 else cosb**spec_n  # the default stays bit-identical
+            spec[u] += refl * lobe * w * 120.0
             if gzp > 0.0:  # edge shadows start where the beam leaves a grazed wall: distal of the tangent points
                 loss[u] += 1.5 * (1.0 - cosb) ** 4 * w
 

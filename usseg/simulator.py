@@ -18,7 +18,7 @@ be run and tested on its own (see README "Simulator"):
    crosses the slice obliquely has a blurred edge) and over the part of the PSF
    the pixel grid cannot resolve plus the pixel's own cell, so the echo rises
    over the PSF width at a lumen edge as a physics simulator's does. Specular
-   wall lines (R |cos|^4 to the beam), grazing-edge and bubble losses. Per region
+   wall lines (R |cos|^n to the beam, n = 4 unless a vessel says otherwise), grazing-edge and bubble losses. Per region
    too: attenuation (a layer may attenuate more than the tissue).
 3. Point-spread function (:meth:`Simulator.apply_psf`): separable Gaussian;
    axial width from the bandwidth (shrinks with frequency), lateral width from
@@ -250,15 +250,18 @@ class Simulator:
         self._compliance = np.array([v.compliance for v in vessels], dtype=np.float64)
         self._min_r = np.array([v.radii.min() for v in vessels], dtype=np.float64)
         self._wall_mm = np.array([v.wall_thickness_mm for v in vessels], dtype=np.float64)
-        per_vessel = np.zeros((4, MAX_VESSELS))  # wall ratio, echogenicity, reflectivity; largest radius
+        per_vessel = np.zeros((5, MAX_VESSELS))  # wall ratio, echogenicity, reflectivity, its exponent; radius
         for k, v in enumerate(vessels):
             per_vessel[:, k] = (
                 v.wall_thickness_mm / v.radii.mean(),
                 v.wall_echogenicity,
                 v.wall_reflectivity,
+                v.wall_specular_exponent,
                 v.radii.max(),
             )
-        self._wall_ratio, self._wall_echo, self._wall_refl, self._max_r = (np.ascontiguousarray(x) for x in per_vessel)
+        self._wall_ratio, self._wall_echo, self._wall_refl, self._wall_spec_n, self._max_r = (
+            np.ascontiguousarray(x) for x in per_vessel
+        )
         refl = phantom.reflectors
         self._bub_c = np.array([b.center_mm for b in refl], dtype=np.float64).reshape(-1, 3)
         self._bub_r = np.array([b.radius_mm for b in refl], dtype=np.float64)
@@ -365,6 +368,7 @@ class Simulator:
             wall_ratio=self._wall_ratio,
             wall_echo=self._wall_echo,
             wall_refl=self._wall_refl,
+            wall_spec_n=self._wall_spec_n,
             box=box,
             max_radius_mm=self._max_r,
         )
