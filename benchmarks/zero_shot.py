@@ -329,8 +329,7 @@ def main(argv: list[str]) -> int:
         raise UsageError(f"--vessel-free {a.vessel_free}: no images/ folder; make one with usseg-data vessel-free")
     plan = {"frames": a.frames, "steps": a.steps, "sim_seed": a.sim_seed, "neck": NECK, "simulate_args": extra,
             "data": str(a.data), **({"weight_ema": a.weight_ema} if a.weight_ema else {}),
-            **({"frames_per_sweep": a.frames_per_sweep} if a.frames_per_sweep != 8 else {}),
-            **({"curve_every": CURVE_EVERY} if a.curve else {})}  # fmt: skip
+            **({"frames_per_sweep": a.frames_per_sweep} if a.frames_per_sweep != 8 else {})}  # fmt: skip
     a.out.mkdir(parents=True, exist_ok=True)
     plan_path = a.out / "plan.json"
     if plan_path.is_file() and json.loads(plan_path.read_text()) != plan:
