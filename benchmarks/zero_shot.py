@@ -169,7 +169,7 @@ def curve_of(run: Path, a) -> dict[int, dict[str, float]]:
                 folder, a.data, a.data, None, checkpoint=str(path.resolve()), name=f"real{suffix}", mirror=a.mirror
             )
             atomic_write_json(done, dice)
-            (folder / "model.onnx").unlink(missing_ok=True)  # the snapshot stays; 6 MB per export is not worth keeping
+            (folder / "model.onnx").unlink(missing_ok=True)  # the snapshot stays and exports again in seconds
         curve[step] = json.loads(done.read_text())
     return curve
 

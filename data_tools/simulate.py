@@ -85,13 +85,12 @@ class SimConfig:
     # share of neck sweeps whose subcutaneous fat is dark lobules between thin septa (usseg.phantom.fat_lobules)
     fat_lobule_rate: float = 0.0
     # with wall_contrast "tissue": every vessel wall's echogenicity over its tissue's, LO:HI (None: 0.5-3 for
-    # the carotid, 0.5-2 for the jugular, 0.7-3 for small vessels). Beside the lumen, where no wall is
-    # specular, real carotids rise to the tissue's grey without a brighter rim; the 0.5-3 walls peak at twice
-    # the tissue's grey there (benchmarks/sim_vs_real.py)
+    # the carotid, 0.5-2 for the jugular, 0.7-3 for small vessels)
     wall_ratio: tuple | None = None
     # how fast a vessel wall's specular echo fades as its normal turns from the beam, |cos|^n, n LO:HI drawn per
     # scene (None: 4, which lights the wall up to ~60 deg off the beam: a ring). Where the carotid's edge faces
-    # 45-70 deg off the beam, real frames rise to the tissue's grey with no rim; n = 4 peaks at twice it there
+    # 30-60 deg off the beam, real frames rise to the tissue's grey with no rim; n = 4 peaks at twice it there
+    # (benchmarks/sim_vs_real.py), and fainter diffuse walls (wall_ratio 0.2-0.8) leave that rim as it is
     wall_specular_exponent: tuple | None = None
 
     def to_dict(self) -> dict:

@@ -141,8 +141,8 @@ class TrainConfig:
     max_minutes: float = 0.0  # 0: no time limit
     val_every: int = 0  # 0: validate at the end of every epoch
     # also keep the delivered model of each checkpoint whose step is a multiple of this, as
-    # snapshots/stepNNNNNN.pt (model only): on simulation-only runs the real-data Dice moves by up to
-    # +-0.2 between checkpoints 100 steps apart (README, zero-shot), which only such snapshots show. 0: off
+    # snapshots/stepNNNNNN.pt (model only): on simulation-only runs one real recording's Dice moves by up to
+    # 0.47 between checkpoints 100 steps apart (README, zero-shot), which only such snapshots show. 0: off
     keep_every: int = 0
     val_fraction: float = 0.1
     split: str = "group"
