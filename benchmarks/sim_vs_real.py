@@ -33,6 +33,7 @@ from usseg.atomic import atomic_write_json, atomic_write_text
 from usseg.cli_util import run_cli
 from usseg.dataset import load_pair, open_dataset
 from usseg.errors import UsageError
+from usseg.inference import select_blob
 
 GRID_HW = (256, 256)
 SIDEWAYS_FROM_VERTICAL_DEG = 45.0  # the edge profile: where the lumen edge faces at least this far from the beam
@@ -42,10 +43,9 @@ STATS = ("frame_grey", "near_black", "lumen_grey", "ring_grey", "top_wall_grey",
 
 
 def largest_blob(mask: np.ndarray) -> np.ndarray | None:
-    n, lab, st, _ = cv2.connectedComponentsWithStats((mask > 0).astype(np.uint8))
-    if n < 2:
-        return None
-    return (lab == 1 + int(np.argmax(st[1:, cv2.CC_STAT_AREA]))).astype(np.uint8)
+    """The largest labelled blob (``usseg.inference.select_blob``'s rule without tracking), None without one."""
+    blob, centroid, _ = select_blob(mask)
+    return blob if centroid is not None else None
 
 
 def _mean(a: np.ndarray) -> float:
@@ -102,8 +102,7 @@ def summarise(folder: Path, frames: int, seed: int) -> dict:
     """Median of every statistic and the mean edge profile over up to ``frames`` frames of ``folder``."""
     index = open_dataset(folder)
     names = list(index.names)
-    pick = sorted(np.random.default_rng(seed).permutation(len(names))[:frames]) if len(names) > frames else None
-    chosen = [names[i] for i in pick] if pick is not None else names
+    chosen = [names[i] for i in sorted(np.random.default_rng(seed).permutation(len(names))[:frames])]
     rows, profiles = [], []
     for name in chosen:
         image, mask = load_pair(index, name, GRID_HW)

@@ -91,12 +91,13 @@ def pretrain(
     if steps_done(run) >= steps:
         return
     resume = ["--resume"] if (run / "last.pt").exists() else []
-    ema = ["--weight-ema", str(weight_ema)] if weight_ema else []
-    ema += ["--keep-every", str(CURVE_EVERY)] if curve else []
+    options = (["--weight-ema", str(weight_ema)] if weight_ema else []) + (
+        ["--keep-every", str(CURVE_EVERY)] if curve else []
+    )
     with open(run.parent / f"{run.name}_train.log", "a") as log:
         subprocess.run(
             [*train_command(threads), "--data", str(sim), "--out", str(run), "--max-steps", str(steps),
-             "--val-every", str(CURVE_EVERY), "--seed", str(seed), "--no-progress", *ema, *resume],
+             "--val-every", str(CURVE_EVERY), "--seed", str(seed), "--no-progress", *options, *resume],
             check=True, stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip
 

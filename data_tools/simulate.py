@@ -595,24 +595,12 @@ def add_parser(sub) -> None:
         ("reverberation-db", "first reverberation between the probe face and the tissue, LO:HI dB below the direct "
          "echo, drawn per scene (default: none; e.g. --reverberation-db=-40:-20 copies the fascia above a vessel "
          "into its lumen)"),
+        ("wall-ratio", "with --wall-contrast tissue: every vessel wall's echogenicity over its tissue's, drawn per "
+         "vessel (default 0.5:3 for the carotid, 0.5:2 for the jugular, 0.7:3 for small vessels)"),
+        ("wall-specular-exponent", "vessel walls' specular echo falls as |cos|^n of the angle to the beam, n drawn "
+         "per scene (default 4: the wall shines all round; e.g. 16:64 leaves the sides dark, as in vivo)"),
     ):  # fmt: skip
-        p.add_argument(f"--{flag}", type=lambda s, f=flag: parse_range(s, f), default=None, help=text)
-    p.add_argument(
-        "--wall-ratio",
-        type=lambda s: parse_range(s, "wall-ratio"),
-        default=None,
-        metavar="LO:HI",
-        help="with --wall-contrast tissue: every vessel wall's echogenicity over its tissue's, drawn per vessel "
-        "(default 0.5:3 for the carotid, 0.5:2 for the jugular, 0.7:3 for small vessels)",
-    )
-    p.add_argument(
-        "--wall-specular-exponent",
-        type=lambda s: parse_range(s, "wall-specular-exponent"),
-        default=None,
-        metavar="LO:HI",
-        help="vessel walls' specular echo falls as |cos|^n of the angle to the beam, n drawn per scene (default "
-        "4: the wall shines all round; e.g. 16:64 leaves the sides dark, as in vivo)",
-    )
+        p.add_argument(f"--{flag}", type=lambda s, f=flag: parse_range(s, f), default=None, metavar="LO:HI", help=text)
     p.add_argument(
         "--fat-lobule-rate",
         type=float,
