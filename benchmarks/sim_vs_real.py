@@ -10,6 +10,8 @@ table gives the median over up to ``--frames`` frames of each folder (frames wit
 - ``lumen_grey``; ``ring_grey``: the band up to 7 px outside the lumen;
 - ``top_wall_grey`` / ``bottom_wall_grey``: the 4 rows just above / below the lumen, within its width;
 - ``beside_grey``: the rows of the lumen, one lumen width either side of it;
+- ``below_grey`` / ``below_beside_grey``: mean grey of a box one lumen height deep under the lumen, and of the
+  same rows one lumen width either side;
 - ``enhancement``: mean grey of a box one lumen height deep under the lumen over that of the same rows one
   lumen width either side (posterior enhancement, as a reader sees it: fluid attenuates less than tissue);
 - the lateral edge profile: mean grey against the signed distance to the lumen edge (px; 0 is the lumen's
@@ -39,7 +41,7 @@ GRID_HW = (256, 256)
 SIDEWAYS_FROM_VERTICAL_DEG = 45.0  # the edge profile: where the lumen edge faces at least this far from the beam
 PROFILE_PX = np.arange(-8, 11)  # signed distance to the lumen edge, network pixels
 STATS = ("frame_grey", "near_black", "lumen_grey", "ring_grey", "top_wall_grey", "bottom_wall_grey",
-         "beside_grey", "enhancement")  # fmt: skip
+         "beside_grey", "below_grey", "below_beside_grey", "enhancement")  # fmt: skip
 
 
 def largest_blob(mask: np.ndarray) -> np.ndarray | None:
@@ -74,6 +76,8 @@ def frame_stats(image: np.ndarray, blob: np.ndarray) -> dict[str, float]:
         "top_wall_grey": _mean(img[max(0, y0 - 4) : y0, x0:x1]),
         "bottom_wall_grey": _mean(img[y1 : y1 + 4, x0:x1]),
         "beside_grey": _mean(beside(y0, y1)),
+        "below_grey": _mean(below),
+        "below_beside_grey": _mean(below_beside),
         "enhancement": _mean(below) / (_mean(below_beside) + 1.0) if below.size and below_beside.size else np.nan,
     }
 

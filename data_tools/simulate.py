@@ -92,6 +92,11 @@ class SimConfig:
     # 30-60 deg off the beam, real frames rise to the tissue's grey with no rim; n = 4 peaks at twice it there
     # (benchmarks/sim_vs_real.py), and fainter diffuse walls (wall_ratio 0.2-0.8) leave that rim as it is
     wall_specular_exponent: tuple | None = None
+    # share of the tissue's nominal round-trip loss that the TGC makes up, LO:HI drawn per scene (None: all of it).
+    # Sonographers set TGC by eye for the target's depth and leave the deep field dark; there the less
+    # attenuating lumen's column stays bright (posterior enhancement, 3.4x the grey beside it in the real
+    # carotid frames against 1.4x with full compensation: benchmarks/sim_vs_real.py)
+    tgc_compensation: tuple | None = None
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -160,6 +165,12 @@ def check_config(cfg: SimConfig) -> None:
     se = cfg.wall_specular_exponent
     if se is not None and not 1.0 <= se[0] <= se[1] <= 200.0:
         raise UsageError(f"--wall-specular-exponent {se[0]:g}:{se[1]:g}: must lie within 1..200 (|cos|^n)")
+    tc = cfg.tgc_compensation
+    if tc is not None and not 0.0 <= tc[0] <= tc[1] <= 1.0:
+        raise UsageError(
+            f"--tgc-compensation {tc[0]:g}:{tc[1]:g}: must lie within 0..1 (the share of the tissue's round-trip "
+            "loss the TGC makes up)"
+        )
     wr = cfg.wall_ratio
     if wr is not None and (cfg.wall_contrast != "tissue" or not 0.05 <= wr[0] <= wr[1] <= 5.0):
         raise UsageError(
@@ -273,6 +284,10 @@ def plan_sweep(cfg: SimConfig, sweep: int) -> tuple[Phantom, AcquisitionSettings
     if cfg.lumen_echo_db is not None:  # own stream: the default scenes stay as they were
         db = _u(np.random.default_rng([cfg.seed, sweep, 31]), cfg.lumen_echo_db)
         tissue = replace(tissue, lumen_echogenicity=float(10.0 ** (db / 20.0)))
+    if cfg.tgc_compensation is not None:  # own stream
+        share = _u(np.random.default_rng([cfg.seed, sweep, 59]), cfg.tgc_compensation)
+        slope = share * 2.0 * tissue.attenuation_db_cm_mhz * settings.frequency_mhz
+        settings = settings.with_(tgc_slope_db_per_cm=round(slope, 3))
     if cfg.reverberation_db is not None:  # own stream
         tissue = replace(
             tissue, reverberation_db=_u(np.random.default_rng([cfg.seed, sweep, 41]), cfg.reverberation_db)
@@ -599,6 +614,8 @@ def add_parser(sub) -> None:
          "vessel (default 0.5:3 for the carotid, 0.5:2 for the jugular, 0.7:3 for small vessels)"),
         ("wall-specular-exponent", "vessel walls' specular echo falls as |cos|^n of the angle to the beam, n drawn "
          "per scene (default 4: the wall shines all round; e.g. 16:64 leaves the sides dark, as in vivo)"),
+        ("tgc-compensation", "share of the tissue's round-trip loss the depth gain makes up, drawn per scene "
+         "(default 1: all; e.g. 0.4:0.9 leaves the deep field dark, and the column under a lumen bright, as in vivo)"),
     ):  # fmt: skip
         p.add_argument(f"--{flag}", type=lambda s, f=flag: parse_range(s, f), default=None, metavar="LO:HI", help=text)
     p.add_argument(
@@ -646,6 +663,7 @@ def _cmd(a) -> int:
         fat_lobule_rate=a.fat_lobule_rate,
         wall_ratio=a.wall_ratio,
         wall_specular_exponent=a.wall_specular_exponent,
+        tgc_compensation=a.tgc_compensation,
     )
     m = run(cfg, a.out, workers=a.workers, shard=a.shard, progress=not a.quiet)
     if m is not None:

@@ -210,6 +210,24 @@ def test_wall_specular_exponent_changes_only_the_walls_lobe_and_is_checked(tmp_p
         assert len(err) == 1 and bad[0] in err[0] and not (tmp_path / "x").exists()
 
 
+def test_tgc_compensation_lowers_only_the_depth_gain_and_is_checked(tmp_path, data_cli, capsys):
+    """--tgc-compensation draws per scene the share of the tissue's round-trip loss the TGC makes up (the
+    simulator's default, None, makes up all of it): the scene and the probe path stay as they were."""
+    base = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
+    dim = replace(base, tgc_compensation=(0.2, 0.7))
+    shares = []
+    for k in range(8):
+        a, sa, pa, _ = plan_sweep(base, k)
+        b, sb, pb, _ = plan_sweep(dim, k)
+        assert a == b and repr(pa) == repr(pb) and sa.tgc_slope_db_per_cm is None
+        assert replace(sb, tgc_slope_db_per_cm=None) == sa
+        shares.append(sb.tgc_slope_db_per_cm / (2.0 * b.tissue.attenuation_db_cm_mhz * sb.frequency_mhz))
+    assert 0.2 - 1e-3 <= min(shares) and max(shares) <= 0.7 + 1e-3 and np.ptp(shares) > 0.1
+    assert data_cli(["simulate", "--n", "2", "--tgc-compensation", "0.5:1.5", "--quiet", "--out", tmp_path / "x"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--tgc-compensation 0.5:1.5" in err[0] and not (tmp_path / "x").exists()
+
+
 def test_wall_ratio_sets_every_walls_contrast_to_its_tissue():
     from usseg.phantom import region_echogenicity
 

@@ -422,7 +422,7 @@ def test_sim_vs_real_measures_enhancement_walls_and_the_edge_profile():
     image[blob > 0] = 10
     s = svr.frame_stats(image, blob)
     assert s["lumen_grey"] == 10 and s["beside_grey"] == 40 and s["bottom_wall_grey"] == 120
-    assert s["enhancement"] == pytest.approx(120 / 41)
+    assert s["below_grey"] == 120 and s["below_beside_grey"] == 40 and s["enhancement"] == pytest.approx(120 / 41)
     prof = dict(zip(svr.PROFILE_PX.tolist(), svr.edge_profile(image, blob)))
     assert prof[-3] == prof[0] == 10 and prof[1] == prof[5] == 40  # sideways: no box there
     assert svr.largest_blob(np.zeros((8, 8), np.uint8)) is None
