@@ -223,6 +223,9 @@ def test_tgc_compensation_lowers_only_the_depth_gain_and_is_checked(tmp_path, da
         assert replace(sb, tgc_slope_db_per_cm=None) == sa
         shares.append(sb.tgc_slope_db_per_cm / (2.0 * b.tissue.attenuation_db_cm_mhz * sb.frequency_mhz))
     assert 0.2 - 1e-3 <= min(shares) and max(shares) <= 0.7 + 1e-3 and np.ptp(shares) > 0.1
+    full = replace(base, frequency_mhz=(14.0, 15.0), tgc_compensation=(1.0, 1.0))  # the steepest in-vivo slopes
+    for k in range(30):  # the renderer validates the settings; what auto would give must pass
+        plan_sweep(full, k)[1].validate()
     assert data_cli(["simulate", "--n", "2", "--tgc-compensation", "0.5:1.5", "--quiet", "--out", tmp_path / "x"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--tgc-compensation 0.5:1.5" in err[0] and not (tmp_path / "x").exists()

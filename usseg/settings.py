@@ -54,8 +54,9 @@ class AcquisitionSettings:
             )
         if not (-60.0 <= self.gain_db <= 60.0):
             bad(f"gain_db={self.gain_db}: must be within -60..60 dB")
-        if self.tgc_slope_db_per_cm is not None and not (0.0 <= self.tgc_slope_db_per_cm <= 20.0):
-            bad(f"tgc_slope_db_per_cm={self.tgc_slope_db_per_cm}: must be within 0..20 dB/cm (or None for auto)")
+        # 60 dB/cm: what auto gives for 1 dB/cm/MHz tissue at the top frequency, 30 MHz
+        if self.tgc_slope_db_per_cm is not None and not (0.0 <= self.tgc_slope_db_per_cm <= 60.0):
+            bad(f"tgc_slope_db_per_cm={self.tgc_slope_db_per_cm}: must be within 0..60 dB/cm (or None for auto)")
         if self.width_px < 16 or self.height_px < 16:
             bad(f"image size {self.width_px}x{self.height_px}: must be at least 16x16 pixels")
         if not (self.array_length_mm > 0.0):
