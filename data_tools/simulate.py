@@ -93,9 +93,9 @@ class SimConfig:
     # (benchmarks/sim_vs_real.py), and fainter diffuse walls (wall_ratio 0.2-0.8) leave that rim as it is
     wall_specular_exponent: tuple | None = None
     # share of the tissue's nominal round-trip loss that the TGC makes up, LO:HI drawn per scene (None: all of it).
-    # Sonographers set TGC by eye for the target's depth and leave the deep field dark; there the less
-    # attenuating lumen's column stays bright (posterior enhancement, 3.4x the grey beside it in the real
-    # carotid frames against 1.4x with full compensation: benchmarks/sim_vs_real.py)
+    # Sonographers set TGC by eye for the target's depth and leave the deep field dark: 0:0.5 at 9-12 MHz gives
+    # the real frames' near-black share (72 %), but not their posterior enhancement (1.5x against 3.4x;
+    # benchmarks/sim_vs_real.py, README issue-12 section)
     tgc_compensation: tuple | None = None
 
     def to_dict(self) -> dict:
@@ -615,7 +615,7 @@ def add_parser(sub) -> None:
         ("wall-specular-exponent", "vessel walls' specular echo falls as |cos|^n of the angle to the beam, n drawn "
          "per scene (default 4: the wall shines all round; e.g. 16:64 leaves the sides dark, as in vivo)"),
         ("tgc-compensation", "share of the tissue's round-trip loss the depth gain makes up, drawn per scene "
-         "(default 1: all; e.g. 0.4:0.9 leaves the deep field dark, and the column under a lumen bright, as in vivo)"),
+         "(default 1: all; e.g. 0:0.8 leaves the deep field dark, as sonographers often do)"),
     ):  # fmt: skip
         p.add_argument(f"--{flag}", type=lambda s, f=flag: parse_range(s, f), default=None, metavar="LO:HI", help=text)
     p.add_argument(
