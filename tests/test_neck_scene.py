@@ -188,15 +188,20 @@ def test_lumen_fat_and_reverberation_options_out_of_range_are_one_line(tmp_path,
     assert not (tmp_path / "c").exists() or not any((tmp_path / "c").iterdir())
 
 
+NECK_RANGES = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
+
+
+def paired_plans(changed: SimConfig, sweeps: int = 8):
+    """(phantom, settings, poses) of each sweep planned with NECK_RANGES and with ``changed``, side by side."""
+    for k in range(sweeps):
+        yield plan_sweep(NECK_RANGES, k)[:3], plan_sweep(changed, k)[:3]
+
+
 def test_wall_specular_exponent_changes_only_the_walls_lobe_and_is_checked(tmp_path, data_cli, capsys):
     """--wall-specular-exponent draws one n per scene from its own stream: the scene, the probe path and every
     other wall property stay as they were; out-of-range values are one line before anything is written."""
-    base = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
-    sharp = replace(base, wall_specular_exponent=(16.0, 64.0))
     drawn = []
-    for k in range(8):
-        a, sa, pa, _ = plan_sweep(base, k)
-        b, sb, pb, _ = plan_sweep(sharp, k)
+    for (a, sa, pa), (b, sb, pb) in paired_plans(replace(NECK_RANGES, wall_specular_exponent=(16.0, 64.0))):
         assert sa == sb and repr(pa) == repr(pb) and a.layers == b.layers and a.tissue == b.tissue
         assert [replace(v, wall_specular_exponent=4.0) for v in b.vessels] == list(a.vessels)
         assert {v.wall_specular_exponent for v in a.vessels} == {4.0}
@@ -213,17 +218,13 @@ def test_wall_specular_exponent_changes_only_the_walls_lobe_and_is_checked(tmp_p
 def test_tgc_compensation_lowers_only_the_depth_gain_and_is_checked(tmp_path, data_cli, capsys):
     """--tgc-compensation draws per scene the share of the tissue's round-trip loss the TGC makes up (the
     simulator's default, None, makes up all of it): the scene and the probe path stay as they were."""
-    base = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
-    dim = replace(base, tgc_compensation=(0.2, 0.7))
     shares = []
-    for k in range(8):
-        a, sa, pa, _ = plan_sweep(base, k)
-        b, sb, pb, _ = plan_sweep(dim, k)
+    for (a, sa, pa), (b, sb, pb) in paired_plans(replace(NECK_RANGES, tgc_compensation=(0.2, 0.7))):
         assert a == b and repr(pa) == repr(pb) and sa.tgc_slope_db_per_cm is None
         assert replace(sb, tgc_slope_db_per_cm=None) == sa
         shares.append(sb.tgc_slope_db_per_cm / (2.0 * b.tissue.attenuation_db_cm_mhz * sb.frequency_mhz))
     assert 0.2 - 1e-3 <= min(shares) and max(shares) <= 0.7 + 1e-3 and np.ptp(shares) > 0.1
-    full = replace(base, frequency_mhz=(14.0, 15.0), tgc_compensation=(1.0, 1.0))  # the steepest in-vivo slopes
+    full = replace(NECK_RANGES, frequency_mhz=(14.0, 15.0), tgc_compensation=(1.0, 1.0))  # the steepest in-vivo slopes
     for k in range(30):  # the renderer validates the settings; what auto would give must pass
         plan_sweep(full, k)[1].validate()
     assert data_cli(["simulate", "--n", "2", "--tgc-compensation", "0.5:1.5", "--quiet", "--out", tmp_path / "x"]) == 2
