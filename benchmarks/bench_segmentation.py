@@ -12,6 +12,7 @@ Rows:
   onnx realtime mirrored    the same network exported with --mirror (test-time mirroring: two passes)
   torch eager realtime      model(x) under torch.no_grad()
   onnx fast / torch fast    a base-8 real-time network on the 4x pooled frame (the closed loop's preset)
+  onnx fullres / torch ...  a base-8 network on the whole frame (no pooling: the lumen edge on the 256 grid)
   onnx paper / torch paper  the 31 M-parameter classic U-Net (fewer frames: it is ~100x slower on CPU)
 Weights are random unless --checkpoint-realtime is given: latency does not depend on them.
 """
@@ -138,11 +139,13 @@ def main(argv=None) -> int:
             bench_model("realtime mirrored", rt_mirror, rt_model, args.threads, args.frames, rows, True, eager=False)
             fast_path, fast_model = make_onnx(preset_config("fast"), tmp, "fast")
             bench_model("fast", fast_path, fast_model, args.threads, args.frames, rows, wrapper=True)
+            full_path, full_model = make_onnx(preset_config("fullres"), tmp, "fullres")
+            bench_model("fullres", full_path, full_model, args.threads, args.frames, rows, wrapper=True)
             pp_path, pp_model = make_onnx(paper_cfg, tmp, "paper")
             bench_model("paper", pp_path, pp_model, args.threads, args.paper_frames, rows)
             info = {
                 n: {"params": count_parameters(m), "gflops": count_flops(m) / 1e9}
-                for n, m in (("realtime", rt_model), ("fast", fast_model), ("paper", pp_model))
+                for n, m in (("realtime", rt_model), ("fast", fast_model), ("fullres", full_model), ("paper", pp_model))
             }
             print(f"batch 1, 256x256, {args.threads} threads, cpu_count {os.cpu_count()}")
             for n, v in info.items():

@@ -2,16 +2,18 @@
 
     python benchmarks/zero_shot.py [--data DIR] [--out outputs/zero_shot] [--seeds 0,1,2] [--ensemble K]
         [--checkpoint best.pt|last.pt|last.pt:optimiser] [--frames 1600] [--frames-per-sweep 8] [--steps 800] [--sim-seed 11]
-        [--weight-ema DECAY] [--mirror] [--curve] [--vessel-free DIR] [--torch-threads N] [-- extra usseg-data simulate options]
+        [--weight-ema DECAY] [--mirror] [--curve] [--vessel-free DIR] [--preset NAME] [--torch-threads N]
+        [-- extra usseg-data simulate options]
 
 The first two stages of ``scripts/train_carotid.sh``: its simulated neck views (``NECK``, the same options;
 ``--frames`` of them, ``--frames-per-sweep`` per scene (8), ``--sim-seed``, 10 % beside the artery), then
 ``usseg-train`` for ``--steps`` steps with each training seed (``--weight-ema``: its moving average of the
-weights is the model). Each seed's best.pt (the checkpoint the recipe fine-tunes from) is
-exported and scored with ``usseg-eval segment`` on every recording of ``--data`` (blob tracking within a
-recording), and on ``--vessel-free`` views (``usseg-data vessel-free``; ``--track none``) when given: how
-many of them the model reports a vessel in. The spread between seeds is part of the result: the goal (issue
-12) is a mean of recordings >= 0.85 and a worst recording >= 0.75 with every seed.
+weights is the model; ``--preset``: that network, not usseg-train's default). Each seed's best.pt (the
+checkpoint the recipe fine-tunes from) is exported and scored with ``usseg-eval segment`` on every recording
+of ``--data`` (blob tracking within a recording), and on ``--vessel-free`` views (``usseg-data
+vessel-free``; ``--track none``) when given: how many of them the model reports a vessel in. The spread
+between seeds is part of the result: the goal (issue 12) is a mean of recordings >= 0.85 and a worst
+recording >= 0.75 with every seed.
 
 ``--ensemble K`` also scores consecutive groups of K seeds as one model (``usseg-export onnx`` with K
 checkpoints: the mean of their probabilities), e.g. ``--seeds 0,1,2,3,4,5,6,7,8 --ensemble 3`` gives three
@@ -50,6 +52,7 @@ from label_efficiency import main_one_line, recordings_of, score, short, steps_d
 from usseg.atomic import atomic_write_json, atomic_write_text
 from usseg.cli_util import run_cli
 from usseg.errors import UsageError
+from usseg.model import PRESETS
 from usseg.train.checkpoint import load_checkpoint, save_checkpoint
 from usseg.train.trainer import snapshots
 
@@ -86,13 +89,22 @@ CURVE_EVERY = 100  # --curve: a snapshot at every validation of the pre-training
 
 
 def pretrain(
-    run: Path, sim: Path, steps: int, seed: int, threads: int, weight_ema: float = 0.0, curve: bool = False
+    run: Path,
+    sim: Path,
+    steps: int,
+    seed: int,
+    threads: int,
+    weight_ema: float = 0.0,
+    curve: bool = False,
+    preset: str = "",
 ) -> None:
     if steps_done(run) >= steps:
         return
     resume = ["--resume"] if (run / "last.pt").exists() else []
-    options = (["--weight-ema", str(weight_ema)] if weight_ema else []) + (
-        ["--keep-every", str(CURVE_EVERY)] if curve else []
+    options = (
+        (["--weight-ema", str(weight_ema)] if weight_ema else [])
+        + (["--keep-every", str(CURVE_EVERY)] if curve else [])
+        + (["--preset", preset] if preset else [])
     )
     with open(run.parent / f"{run.name}_train.log", "a") as log:
         subprocess.run(
@@ -306,6 +318,9 @@ def main(argv: list[str]) -> int:
     )
     ap.add_argument("--mirror", action="store_true", help="score with test-time mirroring (usseg-export onnx --mirror)")
     ap.add_argument(
+        "--preset", default="", choices=("", *sorted(PRESETS)), help="network preset (default: usseg-train's)"
+    )
+    ap.add_argument(
         "--curve",
         action="store_true",
         help=f"keep a snapshot of each training every {CURVE_EVERY} steps and score them all: Dice along the "
@@ -330,7 +345,8 @@ def main(argv: list[str]) -> int:
         raise UsageError(f"--vessel-free {a.vessel_free}: no images/ folder; make one with usseg-data vessel-free")
     plan = {"frames": a.frames, "steps": a.steps, "sim_seed": a.sim_seed, "neck": NECK, "simulate_args": extra,
             "data": str(a.data), **({"weight_ema": a.weight_ema} if a.weight_ema else {}),
-            **({"frames_per_sweep": a.frames_per_sweep} if a.frames_per_sweep != 8 else {})}  # fmt: skip
+            **({"frames_per_sweep": a.frames_per_sweep} if a.frames_per_sweep != 8 else {}),
+            **({"preset": a.preset} if a.preset else {})}  # fmt: skip
     a.out.mkdir(parents=True, exist_ok=True)
     plan_path = a.out / "plan.json"
     if plan_path.is_file() and json.loads(plan_path.read_text()) != plan:
@@ -348,7 +364,7 @@ def main(argv: list[str]) -> int:
         todo = f"{a.steps} steps of pre-training" if steps_done(run) < a.steps else f"scoring its {a.checkpoint}"
         print(f"[{k}/{len(seeds)}] seed {seed}: {todo} ...", flush=True)
         t0 = time.perf_counter()
-        pretrain(run, sim, a.steps, seed, a.torch_threads, a.weight_ema, a.curve)
+        pretrain(run, sim, a.steps, seed, a.torch_threads, a.weight_ema, a.curve, a.preset)
         row = scored_row(run, tag, seed, None, a, time.perf_counter() - t0)
         rows.append(row)
         print(

@@ -328,6 +328,20 @@ def test_zero_shot_scores_the_optimisers_weights_of_a_weight_ema_run(train_cli, 
         zs.checkpoint_file(tmp_path / "plain", zs.OPTIMISER)
 
 
+def test_zero_shot_pretrains_the_preset_it_is_given(tmp_path, monkeypatch):
+    """--preset: the pre-training builds that network (what label_efficiency then fine-tunes), not the default."""
+    import torch
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import zero_shot as zs
+
+    monkeypatch.setattr(zs, "CURVE_EVERY", 2)
+    data = make_dataset(tmp_path / "d", n=24, size_hw=(32, 32), n_sweeps=4)
+    zs.pretrain(tmp_path / "pre_s0", data, 2, 0, 1, preset="tiny")
+    ckpt = torch.load(tmp_path / "pre_s0" / "last.pt", weights_only=True)
+    assert ckpt["step"] == 2 and ckpt["model_config"]["base_channels"] == 4, ckpt.get("model_config")
+
+
 def test_zero_shot_curve_scores_every_snapshot_once(train_cli, tmp_path):
     """--curve: every snapshot a pre-training kept is scored on the real recordings once (a rerun reads the kept
     scores back), tabled per seed and step and plotted; a training that kept none is refused in one line."""
