@@ -91,8 +91,10 @@ PRESETS: dict[str, UNetConfig] = {
     # Not measured on real recordings (0.6 mm per pooled pixel for a 40 mm depth): the real-data recipe keeps
     # "realtime".
     # "fullres": the U-Net on the whole 256x256 frame, thinner, one level deeper so that its deepest features see as
-    # much of the neck as "realtime"'s (README, sim-to-real: the real carotids' remaining error is at the lumen's
-    # edge, which "realtime" places on a 128x128 grid; at depth 4 the net lost more carotids to look-alike blobs).
+    # much of the neck as "realtime"'s. The real carotids' remaining error is at the lumen's edge, which "realtime"
+    # draws on a 128x128 grid. Measured (README, sim-to-real; one pre-training seed): median frame Dice 0.926
+    # against 0.915 after one labelled recording, but more look-alike blobs, so the held-out mean gains only
+    # +0.004; at depth 4 it lost more carotids to them. 17.0 ms per frame against realtime's 7.0 (network alone).
     "fullres": UNetConfig(base_channels=8, depth=5, groups=4, max_channels=256, input_stride=1),
     "fast": UNetConfig(base_channels=8, depth=4, groups=4, max_channels=256, input_stride=4),
     "tiny": UNetConfig(base_channels=4, depth=3, groups=2, min_channels_per_group=2),  # tests only
