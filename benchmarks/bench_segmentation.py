@@ -137,15 +137,15 @@ def main(argv=None) -> int:
             bench_model("realtime", rt_path, rt_model, args.threads, args.frames, rows, wrapper=True)
             rt_mirror, _ = make_onnx(rt_cfg, tmp, "realtime", checkpoint=args.checkpoint_realtime, mirror=True)
             bench_model("realtime mirrored", rt_mirror, rt_model, args.threads, args.frames, rows, True, eager=False)
-            fast_path, fast_model = make_onnx(preset_config("fast"), tmp, "fast")
-            bench_model("fast", fast_path, fast_model, args.threads, args.frames, rows, wrapper=True)
-            full_path, full_model = make_onnx(preset_config("fullres"), tmp, "fullres")
-            bench_model("fullres", full_path, full_model, args.threads, args.frames, rows, wrapper=True)
+            others = {}
+            for name in ("fast", "fullres"):
+                path, others[name] = make_onnx(preset_config(name), tmp, name)
+                bench_model(name, path, others[name], args.threads, args.frames, rows, wrapper=True)
             pp_path, pp_model = make_onnx(paper_cfg, tmp, "paper")
             bench_model("paper", pp_path, pp_model, args.threads, args.paper_frames, rows)
             info = {
                 n: {"params": count_parameters(m), "gflops": count_flops(m) / 1e9}
-                for n, m in (("realtime", rt_model), ("fast", fast_model), ("fullres", full_model), ("paper", pp_model))
+                for n, m in {"realtime": rt_model, **others, "paper": pp_model}.items()
             }
             print(f"batch 1, 256x256, {args.threads} threads, cpu_count {os.cpu_count()}")
             for n, v in info.items():

@@ -64,12 +64,8 @@ def test_tissue_wall_contrast_changes_only_the_walls():
 
     from usseg.phantom import region_echogenicity
 
-    gel = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
-    tissue = replace(gel, wall_contrast="tissue")
     ratios = []
-    for k in range(10):
-        a, sa, pa, _ = plan_sweep(gel, k)
-        b, sb, pb, _ = plan_sweep(tissue, k)
+    for (a, sa, pa), (b, sb, pb) in paired_plans(replace(NECK_RANGES, wall_contrast="tissue"), sweeps=10):
         assert sa == sb and repr(pa) == repr(pb) and a.layers == b.layers  # same scene, same probe path
         for va, vb in zip(a.vessels, b.vessels, strict=True):
             assert repr(replace(vb, wall_echogenicity=va.wall_echogenicity)) == repr(va)
@@ -149,15 +145,20 @@ def test_lumen_echo_changes_only_the_lumen_and_shows_in_the_image(tmp_path, data
     assert lumen_grey(["--reverberation-db=-20:-20"]) > lumen_grey([]) + 5.0
 
 
+NECK_RANGES = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
+
+
+def paired_plans(changed: SimConfig, base: SimConfig = NECK_RANGES, sweeps: int = 8):
+    """(phantom, settings, poses) of each sweep planned with ``base`` and with ``changed``, side by side."""
+    for k in range(sweeps):
+        yield plan_sweep(base, k)[:3], plan_sweep(changed, k)[:3]
+
+
 def test_fat_lobules_darken_the_fat_and_add_septa_above_the_muscle():
     from usseg.phantom import region_echogenicity
 
-    base = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
-    lobes = replace(base, fat_lobule_rate=1.0)
     checked = 0
-    for k in range(8):
-        a, sa, pa, _ = plan_sweep(base, k)
-        b, sb, pb, _ = plan_sweep(lobes, k)
+    for (a, sa, pa), (b, sb, pb) in paired_plans(replace(NECK_RANGES, fat_lobule_rate=1.0)):
         assert sa == sb and repr(pa) == repr(pb) and a.vessels == b.vessels and a.tissue == b.tissue
         n_septa = len(b.layers) - len(a.layers)
         assert 1 <= n_septa <= 3 and b.layers[1 + n_septa :] == a.layers[1:]  # the muscle and below: unchanged
@@ -186,15 +187,6 @@ def test_lumen_fat_and_reverberation_options_out_of_range_are_one_line(tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "--reverberation-db -30:-5" in err[0]
     assert not (tmp_path / "c").exists() or not any((tmp_path / "c").iterdir())
-
-
-NECK_RANGES = SimConfig(n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3)
-
-
-def paired_plans(changed: SimConfig, sweeps: int = 8):
-    """(phantom, settings, poses) of each sweep planned with NECK_RANGES and with ``changed``, side by side."""
-    for k in range(sweeps):
-        yield plan_sweep(NECK_RANGES, k)[:3], plan_sweep(changed, k)[:3]
 
 
 def test_wall_specular_exponent_changes_only_the_walls_lobe_and_is_checked(tmp_path, data_cli, capsys):
@@ -235,14 +227,8 @@ def test_tgc_compensation_lowers_only_the_depth_gain_and_is_checked(tmp_path, da
 def test_wall_ratio_sets_every_walls_contrast_to_its_tissue():
     from usseg.phantom import region_echogenicity
 
-    base = SimConfig(
-        n=80, scene="neck", radius_mm=(2.5, 5.5), radius_is_range=True, frames_per_sweep=8, seed=3,
-        wall_contrast="tissue",
-    )  # fmt: skip
-    faint = replace(base, wall_ratio=(0.3, 0.6))
-    for k in range(6):
-        a, _, pa, _ = plan_sweep(base, k)
-        b, _, pb, _ = plan_sweep(faint, k)
+    base = replace(NECK_RANGES, wall_contrast="tissue")
+    for (a, _, pa), (b, _, pb) in paired_plans(replace(base, wall_ratio=(0.3, 0.6)), base, sweeps=6):
         assert repr(pa) == repr(pb) and a.layers == b.layers
         for v in b.vessels:
             x, y, z = v.points[len(v.points) // 2]

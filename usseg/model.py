@@ -94,7 +94,8 @@ PRESETS: dict[str, UNetConfig] = {
     # much of the neck as "realtime"'s. The real carotids' remaining error is at the lumen's edge, which "realtime"
     # draws on a 128x128 grid. Measured (README, sim-to-real; one pre-training seed): median frame Dice 0.926
     # against 0.915 after one labelled recording, but more look-alike blobs, so the held-out mean gains only
-    # +0.004; at depth 4 it lost more carotids to them. 17.0 ms per frame against realtime's 7.0 (network alone).
+    # +0.004; at depth 4 it lost more carotids to them. Zero-shot over three seeds it is behind (0.808 against
+    # 0.839). 17.0 ms per frame against realtime's 7.0 (network alone).
     "fullres": UNetConfig(base_channels=8, depth=5, groups=4, max_channels=256, input_stride=1),
     "fast": UNetConfig(base_channels=8, depth=4, groups=4, max_channels=256, input_stride=4),
     "tiny": UNetConfig(base_channels=4, depth=3, groups=2, min_channels_per_group=2),  # tests only
