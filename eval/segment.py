@@ -275,16 +275,26 @@ def summarise_run(
         "preset": model.metadata.get("preset"),
         "data": str(data),
     }
+    summary["area_ratio_median"] = area_ratio_median(rows)
     per_rec = {}
     for g in sorted({r["recording"] for r in rows}):
         su = summarise([s for s, r in zip(scores, rows) if r["recording"] == g])
         per_rec[g] = {
             k: su[k] for k in ("n_images", "dice_mean", "dice_sd", "iou_mean", "hd95_mm_mean", "assd_mm_mean")
         }
+        per_rec[g]["area_ratio_median"] = area_ratio_median([r for r in rows if r["recording"] == g])
     if len(per_rec) < len(rows):  # only meaningful when recordings group several frames
         summary["per_recording"] = per_rec
         summary["dice_mean_of_recordings"] = float(np.mean([v["dice_mean"] for v in per_rec.values()]))
     return summary
+
+
+def area_ratio_median(rows: list[dict]) -> float:
+    """Median, over the frames with a labelled vessel, of the predicted area over the expert's: whether a model
+    draws the lumen larger (> 1) or smaller (< 1) than the labels, which Dice alone does not say. NaN without
+    labelled vessels."""
+    ratios = [r["pred_px"] / r["ref_px"] for r in rows if r["ref_px"] > 0]
+    return float(np.median(ratios)) if ratios else float("nan")
 
 
 def overlay_tiles(model: SegmentationModel, index: DatasetIndex, rows: list[dict], prev_of: dict, ratio: float) -> list:

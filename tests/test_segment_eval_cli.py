@@ -119,3 +119,38 @@ def test_segment_tracks_the_vessel_within_a_recording(eval_cli, tmp_path):
         res[track] = json.loads(out.read_text())
     assert res["auto"]["dice_mean"] > 0.9
     assert res["none"]["dice_mean"] < 0.3  # 4 of 5 frames take the vein
+
+
+def test_segment_reports_how_much_larger_than_the_labels_the_model_draws(eval_cli, tmp_path):
+    """Every frame holds one dark disc of radius 12 px, which the hand-made model marks exactly. In recording
+    'tight' the expert drew a radius-8 disc inside it, in 'exact' the whole disc: the model draws (12/8)^2 = 2.25
+    times the labelled area in the first and the labelled area in the second, per recording and as a median."""
+    import csv as _csv
+
+    from usseg.dataset import write_frame
+
+    rng = np.random.default_rng(1)
+    root, rows = tmp_path / "rec", []
+    for rec, label_r in (("tight", 8), ("exact", 12)):
+        for i in range(3):
+            h, w = 64, 96
+            img = np.clip(70 + 45 * rng.rayleigh(1.0, (h, w)), 0, 255).astype(np.uint8)
+            centre = (30 + 10 * i, 32)
+            dark = np.zeros((h, w), np.uint8)
+            cv2.circle(dark, centre, 12, 1, -1)
+            img[dark > 0] = 12
+            mask = np.zeros((h, w), np.uint8)
+            cv2.circle(mask, centre, label_r, 1, -1)
+            write_frame(root, f"{rec}_slice_{i}", img, mask)
+            rows.append({"file": f"{rec}_slice_{i}.png", "sequence": rec})
+    with open(root / "manifest.csv", "w", newline="") as f:
+        wr = _csv.DictWriter(f, fieldnames=["file", "sequence"])
+        wr.writeheader()
+        wr.writerows(rows)
+    model = make_dark_is_vessel_onnx(tmp_path / "m.onnx", (64, 96))
+    out = tmp_path / "seg.json"
+    assert eval_cli(["segment", "--model", str(model), "--data", str(root), "--json", str(out), "--no-progress"]) == 0
+    res = json.loads(out.read_text())
+    assert abs(res["per_recording"]["tight"]["area_ratio_median"] - 2.25) < 0.1
+    assert abs(res["per_recording"]["exact"]["area_ratio_median"] - 1.0) < 0.03
+    assert 1.0 < res["area_ratio_median"] < 2.25
