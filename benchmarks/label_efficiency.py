@@ -68,6 +68,7 @@ from usseg.atomic import atomic_write_json, atomic_write_text
 from usseg.cli_util import run_cli
 from usseg.dataset import MANIFEST_NAME, DatasetIndex, natural_key, open_dataset, write_manifest
 from usseg.errors import UsageError
+from usseg.eval.segment import area_ratio_median
 from usseg.grouping import recording_of
 
 GOALS = {"one_recording": 0.93, "one_recording_worst": 0.88, "ten_frames": 0.90, "five_recordings": 0.95}
@@ -342,6 +343,75 @@ def table_md(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def held_out_area_ratios(run: Path, name: str) -> dict[str, float]:
+    """Per held-out recording, the median of the predicted over the expert's area (``run/name_per_image.csv``,
+    frames with a labelled vessel): the same as ``usseg-eval segment``'s ``area_ratio_median``."""
+    with open(run / f"{name}_per_image.csv", newline="") as f:
+        rows = [{**r, "pred_px": float(r["pred_px"]), "ref_px": float(r["ref_px"])} for r in csv.DictReader(f)]
+    return {
+        rec: area_ratio_median([r for r in rows if r["recording"] == rec])
+        for rec in sorted({r["recording"] for r in rows})
+    }
+
+
+def fit_label_scales(ratios: dict[tuple[str, str], float]) -> tuple[dict[str, float], float]:
+    """One outline scale per recording from the area ratios of nets fine-tuned on one recording and scored on another:
+    log ratio(labelled, held out) = a_labelled - a_held_out, least squares with sum(a) = 0. A net copies the outline of
+    the recording it learned from, so exp(a) says how large each recording's labels are drawn against the others'.
+    Returns ({recording: exp(a)}, R^2 of the fit on the log ratios)."""
+    recs = sorted({r for pair in ratios for r in pair})
+    pairs = [p for p in ratios if np.isfinite(ratios[p]) and ratios[p] > 0]
+    design = np.zeros((len(pairs) + 1, len(recs)))
+    target = np.zeros(len(pairs) + 1)
+    for i, (lab, held) in enumerate(pairs):
+        design[i, recs.index(lab)], design[i, recs.index(held)], target[i] = 1.0, -1.0, np.log(ratios[lab, held])
+    design[-1] = 1.0  # the scales' geometric mean is 1
+    a = np.linalg.lstsq(design, target, rcond=None)[0]
+    resid = target[:-1] - design[:-1] @ a
+    spread = target[:-1].var()
+    return {r: float(np.exp(x)) for r, x in zip(recs, a)}, float(1 - resid.var() / spread) if spread > 0 else 1.0
+
+
+def area_dice_bound(ratio: float) -> float:
+    """The highest Dice two masks can have when one has ``ratio`` times the other's area."""
+    return 2 * min(ratio, 1.0) / (1 + ratio)
+
+
+def label_scale_report(results: list[dict], out: Path, name: str) -> tuple[dict, str]:
+    """For the one-recording runs of each init: the labelled x held-out matrix of area ratios, the outline scale
+    per recording fitted to it, and the Dice that the worst pair's area ratio alone allows (json, markdown)."""
+    report, lines = {}, []
+    for init in sorted({r["init"] for r in results}):
+        runs = [r for r in results if (r["init"], r["experiment"], r["count"]) == (init, "recordings", 1)]
+        if len(runs) < 2:
+            continue
+        ratios = {}
+        for r in runs:
+            for held, q in held_out_area_ratios(out / "runs" / f"{init}_{r['id']}", name).items():
+                ratios[short(r["train"][0]), short(held)] = q
+        scales, r2 = fit_label_scales(ratios)
+        worst = min(ratios, key=lambda p: area_dice_bound(ratios[p]))
+        recs = sorted(scales)
+        report[init] = {"area_ratio": {f"{a}>{b}": q for (a, b), q in sorted(ratios.items())}, "scale": scales,
+                        "r2": r2, "worst_pair": list(worst), "worst_pair_dice_bound": area_dice_bound(ratios[worst])}  # fmt: skip
+        lines += [
+            f"\n{init}, one labelled recording: predicted area / expert's on the held-out recordings (median over "
+            "frames; rows: the labelled recording)\n",
+            "| labelled | " + " | ".join(recs) + " |",
+            "|---" * (len(recs) + 1) + "|",
+            *[
+                f"| {a} | "
+                + " | ".join("-" if a == b else f"{ratios.get((a, b), float('nan')):.2f}" for b in recs)
+                + " |"
+                for a in recs
+            ],
+            f"| outline scale fitted (R^2 {r2:.2f}) | " + " | ".join(f"{scales[b]:.2f}" for b in recs) + " |",
+            f"\nWorst pair: labelled {worst[0]}, held out {worst[1]}: area ratio {ratios[worst]:.2f}; a frame drawn "
+            f"at that ratio scores at most Dice {area_dice_bound(ratios[worst]):.3f}, however well its outline is placed.",
+        ]
+    return report, "\n".join(lines) + ("\n" if lines else "")
+
+
 def plot(rows: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -573,8 +643,9 @@ def main(argv: list[str]) -> int:
                "train_args": extra, "draws": a.draws, "goals": GOALS, "rows": rows}  # fmt: skip
     suffix = "_mirror" if a.mirror else ""
     outs = [a.out / f"summary{suffix}.json", a.out / f"table{suffix}.md", a.out / f"label_efficiency{suffix}.png"]
+    summary["label_scale"], scale_md = label_scale_report(list(done.values()), a.out, f"heldout{suffix}")
     atomic_write_json(outs[0], summary)
-    atomic_write_text(outs[1], table_md(rows))
+    atomic_write_text(outs[1], table_md(rows) + scale_md)
     plot(rows, outs[2])
     print(table_md(rows) + "-> " + ", ".join(map(str, outs)))
     return 0

@@ -104,6 +104,38 @@ def test_label_efficiency_table_counts_the_runs_of_one_init_alone():
     assert "| 1 recording | 2 | 0.825 ± 0.035 (0.700) | - |" in table, table
 
 
+def test_label_efficiency_finds_each_recordings_outline_scale(tmp_path):
+    """Three recordings whose experts drew the lumen at 1.2x, 1.0x and 0.8x (by area) of some common outline: a net
+    fine-tuned on recording L and scored on H draws s_L / s_H of H's labelled area. From the held-out per-image CSVs
+    of the one-recording runs the report recovers the scales (up to their geometric mean), fits them exactly, and
+    names the pair with the largest mismatch (labelled 'A', held out 'C': ratio 1.5, Dice at most 0.8)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import label_efficiency as le
+
+    scale = {"rec0001A": 1.2, "rec0002B": 1.0, "rec0003C": 0.8}
+    results = []
+    for lab in scale:
+        run = tmp_path / "runs" / f"pretrained_rec1_{lab}"
+        run.mkdir(parents=True)
+        lines = ["name,recording,dice,pred_px,ref_px"]
+        for held in scale:
+            if held != lab:
+                lines += [f"{held}_{k},{held},0.9,{1000 * scale[lab] / scale[held] * (1 + d):.0f},1000"
+                          for k, d in enumerate((-0.01, 0.0, 0.01))]  # fmt: skip
+        lines.append(f"{held}_empty,{held},1.0,0,0")  # a frame without a labelled vessel does not count
+        (run / "heldout_per_image.csv").write_text("\n".join(lines) + "\n")
+        results.append({"init": "pretrained", "experiment": "recordings", "count": 1, "id": f"rec1_{lab}",
+                        "train": [lab], "dice": {}})  # fmt: skip
+    report, md = le.label_scale_report(results, tmp_path, "heldout")
+    got = report["pretrained"]
+    geo = np.prod(list(scale.values())) ** (1 / 3)
+    for rec, s in scale.items():
+        assert got["scale"][le.short(rec)] == pytest.approx(s / geo, rel=1e-3)
+    assert got["r2"] == pytest.approx(1.0, abs=1e-6)
+    assert got["worst_pair"] == ["0001", "0003"] and got["worst_pair_dice_bound"] == pytest.approx(0.8)
+    assert "| 0001 | - | 1.20 | 1.50 |" in md, md
+
+
 def test_recipe_refuses_fewer_frames_than_a_batch_before_simulating(tmp_path):
     if not (ROOT / ".venv" / "bin" / "usseg-train").exists():
         pytest.skip("the recipe needs .venv (bash scripts/setup.sh)")
