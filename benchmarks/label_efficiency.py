@@ -343,15 +343,19 @@ def table_md(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def held_out_area_ratios(run: Path, name: str) -> dict[str, float]:
-    """Per held-out recording, the median of the predicted over the expert's area (``run/name_per_image.csv``,
-    frames with a labelled vessel): the same as ``usseg-eval segment``'s ``area_ratio_median``."""
+def held_out_area_ratios(run: Path, name: str) -> dict[str, tuple[float, float]]:
+    """Per held-out recording of ``run/name_per_image.csv``, over the frames with a labelled vessel: the median of
+    the predicted over the expert's area (``usseg-eval segment``'s ``area_ratio_median``) and the mean of the
+    Dice each frame's area ratio alone allows (``area_dice_bound``): the most that recording can score with masks
+    of those sizes."""
     with open(run / f"{name}_per_image.csv", newline="") as f:
         rows = [{**r, "pred_px": float(r["pred_px"]), "ref_px": float(r["ref_px"])} for r in csv.DictReader(f)]
-    return {
-        rec: area_ratio_median([r for r in rows if r["recording"] == rec])
-        for rec in sorted({r["recording"] for r in rows})
-    }
+    out = {}
+    for rec in sorted({r["recording"] for r in rows}):
+        mine = [r for r in rows if r["recording"] == rec]
+        bounds = [area_dice_bound(r["pred_px"] / r["ref_px"]) for r in mine if r["ref_px"] > 0]
+        out[rec] = (area_ratio_median(mine), float(np.mean(bounds)) if bounds else float("nan"))
+    return out
 
 
 def fit_label_scales(ratios: dict[tuple[str, str], float]) -> tuple[dict[str, float], float]:
@@ -379,21 +383,25 @@ def area_dice_bound(ratio: float) -> float:
 
 def label_scale_report(results: list[dict], out: Path, name: str) -> tuple[dict, str]:
     """For the one-recording runs of each init: the labelled x held-out matrix of area ratios, the outline scale
-    per recording fitted to it, and the Dice that the worst pair's area ratio alone allows (json, markdown)."""
+    per recording fitted to it, and the Dice that the masks' areas alone allow (per pair, its worst, and the mean
+    over choices as the goal counts it), as json and markdown."""
     report, lines = {}, []
     for init in sorted({r["init"] for r in results}):
         runs = [r for r in results if (r["init"], r["experiment"], r["count"]) == (init, "recordings", 1)]
         if len(runs) < 2:
             continue
-        ratios = {}
+        ratios, bounds = {}, {}
         for r in runs:
-            for held, q in held_out_area_ratios(out / "runs" / f"{init}_{r['id']}", name).items():
-                ratios[short(r["train"][0]), short(held)] = q
+            for held, (q, b) in held_out_area_ratios(out / "runs" / f"{init}_{r['id']}", name).items():
+                ratios[short(r["train"][0]), short(held)], bounds[short(r["train"][0]), short(held)] = q, b
         scales, r2 = fit_label_scales(ratios)
-        worst = min(ratios, key=lambda p: area_dice_bound(ratios[p]))
+        worst = min(bounds, key=lambda p: bounds[p])
         recs = sorted(scales)
+        by_choice = [np.mean([b for (lab, _), b in bounds.items() if lab == c]) for c in {p[0] for p in bounds}]
         report[init] = {"area_ratio": {f"{a}>{b}": q for (a, b), q in sorted(ratios.items())}, "scale": scales,
-                        "r2": r2, "worst_pair": list(worst), "worst_pair_dice_bound": area_dice_bound(ratios[worst])}  # fmt: skip
+                        "r2": r2, "dice_bound": {f"{a}>{b}": v for (a, b), v in sorted(bounds.items())},
+                        "worst_pair": list(worst), "worst_pair_dice_bound": bounds[worst],
+                        "mean_dice_bound": float(np.mean(by_choice))}  # fmt: skip
         lines += [
             f"\n{init}, one labelled recording: predicted area / expert's on the held-out recordings (median over "
             "frames; rows: the labelled recording)\n",
@@ -406,8 +414,8 @@ def label_scale_report(results: list[dict], out: Path, name: str) -> tuple[dict,
                 for a in recs
             ],
             f"| outline scale fitted (R^2 {r2:.2f}) | " + " | ".join(f"{scales[b]:.2f}" for b in recs) + " |",
-            f"\nWorst pair: labelled {worst[0]}, held out {worst[1]}: area ratio {ratios[worst]:.2f}; a frame drawn "
-            f"at that ratio scores at most Dice {area_dice_bound(ratios[worst]):.3f}, however well its outline is placed.",
+            f"\nThe masks' areas alone allow Dice {bounds[worst]:.3f} on the worst pair (labelled {worst[0]}, held out "
+            f"{worst[1]}) and {np.mean(by_choice):.3f} on the mean over choices, however well the outlines are placed.",
         ]
     return report, "\n".join(lines) + ("\n" if lines else "")
 

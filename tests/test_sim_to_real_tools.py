@@ -108,7 +108,7 @@ def test_label_efficiency_finds_each_recordings_outline_scale(tmp_path):
     """Three recordings whose experts drew the lumen at 1.2x, 1.0x and 0.8x (by area) of some common outline: a net
     fine-tuned on recording L and scored on H draws s_L / s_H of H's labelled area. From the held-out per-image CSVs
     of the one-recording runs the report recovers the scales (up to their geometric mean), fits them exactly, and
-    names the pair with the largest mismatch (labelled 'A', held out 'C': ratio 1.5, Dice at most 0.8)."""
+    names the pair with the largest mismatch ('A' and 'C': ratio 1.5 or 1 / 1.5, Dice at most 0.8)."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import label_efficiency as le
 
@@ -132,7 +132,9 @@ def test_label_efficiency_finds_each_recordings_outline_scale(tmp_path):
     for rec, s in scale.items():
         assert got["scale"][le.short(rec)] == pytest.approx(s / geo, rel=1e-3)
     assert got["r2"] == pytest.approx(1.0, abs=1e-6)
-    assert got["worst_pair"] == ["0001", "0003"] and got["worst_pair_dice_bound"] == pytest.approx(0.8)
+    assert set(got["worst_pair"]) == {"0001", "0003"}  # 1.5x one way, 1/1.5 the other: the same bound
+    assert got["worst_pair_dice_bound"] == pytest.approx(0.8, abs=1e-3)
+    assert got["dice_bound"]["0001>0002"] == pytest.approx(2 / 2.2, abs=1e-3)
     assert "| 0001 | - | 1.20 | 1.50 |" in md, md
 
 
