@@ -26,6 +26,10 @@ the same number of steps. Scored with ``usseg-eval segment`` (the exported
 model, blob tracking within a recording). A run already done is skipped, a killed
 one resumes. Writes ``OUT/summary.json``, ``OUT/table.md`` and
 ``OUT/label_efficiency.png``; per run ``OUT/runs/ID/`` (checkpoints, ``heldout.json``).
+With one labelled recording the table also holds the labelled x held-out matrix of
+predicted / expert area and one outline scale per recording fitted to it
+(``label_scale`` in the summary): a net copies its recording's outline, and the
+masks' areas alone bound the Dice it can reach on another recording's labels.
 
 ``--vessel-free DIR`` (``usseg-data vessel-free``) also scores the held-out
 recordings' vessel-free views (share with a vessel reported). ``--train-negatives``
