@@ -396,8 +396,13 @@ def label_scale_report(results: list[dict], out: Path, name: str) -> tuple[dict,
             continue
         ratios, bounds = {}, {}
         for r in runs:
-            for held, (q, b) in held_out_area_ratios(out / "runs" / f"{init}_{r['id']}", name).items():
+            run = out / "runs" / f"{init}_{r['id']}"
+            if not (run / f"{name}_per_image.csv").is_file():  # a run folder removed since: no areas to read
+                continue
+            for held, (q, b) in held_out_area_ratios(run, name).items():
                 ratios[short(r["train"][0]), short(held)], bounds[short(r["train"][0]), short(held)] = q, b
+        if len({lab for lab, _ in ratios}) < 2:
+            continue
         scales, r2 = fit_label_scales(ratios)
         worst = min(bounds, key=lambda p: bounds[p])
         recs = sorted(scales)
