@@ -394,15 +394,17 @@ def label_scale_report(results: list[dict], out: Path, name: str) -> tuple[dict,
         runs = [r for r in results if (r["init"], r["experiment"], r["count"]) == (init, "recordings", 1)]
         if len(runs) < 2:
             continue
-        ratios, bounds = {}, {}
+        areas = {}  # (labelled, held out): (median area ratio, Dice bound)
         for r in runs:
             run = out / "runs" / f"{init}_{r['id']}"
             if not (run / f"{name}_per_image.csv").is_file():  # a run folder removed since: no areas to read
                 continue
-            for held, (q, b) in held_out_area_ratios(run, name).items():
-                ratios[short(r["train"][0]), short(held)], bounds[short(r["train"][0]), short(held)] = q, b
-        if len({lab for lab, _ in ratios}) < 2:
+            lab = short(r["train"][0])
+            areas.update({(lab, short(held)): v for held, v in held_out_area_ratios(run, name).items()})
+        if len({lab for lab, _ in areas}) < 2:
             continue
+        ratios = {p: q for p, (q, _) in areas.items()}
+        bounds = {p: b for p, (_, b) in areas.items()}
         scales, r2 = fit_label_scales(ratios)
         worst = min(bounds, key=lambda p: bounds[p])
         recs = sorted(scales)

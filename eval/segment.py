@@ -262,6 +262,7 @@ def summarise_run(
     summary = {
         **summarise(scores),
         "dice_all_blobs_mean": float(np.mean([r["dice_all_blobs"] for r in rows])),
+        "area_ratio_median": area_ratio_median(rows),
         **presence_rates(rows),
         "presence_rule": asdict(model.presence),
         "latency_ms_median": float(np.median(lat)),
@@ -275,14 +276,14 @@ def summarise_run(
         "preset": model.metadata.get("preset"),
         "data": str(data),
     }
-    summary["area_ratio_median"] = area_ratio_median(rows)
     per_rec = {}
     for g in sorted({r["recording"] for r in rows}):
-        su = summarise([s for s, r in zip(scores, rows) if r["recording"] == g])
+        mine = [k for k, r in enumerate(rows) if r["recording"] == g]
+        su = summarise([scores[k] for k in mine])
         per_rec[g] = {
-            k: su[k] for k in ("n_images", "dice_mean", "dice_sd", "iou_mean", "hd95_mm_mean", "assd_mm_mean")
+            **{k: su[k] for k in ("n_images", "dice_mean", "dice_sd", "iou_mean", "hd95_mm_mean", "assd_mm_mean")},
+            "area_ratio_median": area_ratio_median([rows[k] for k in mine]),
         }
-        per_rec[g]["area_ratio_median"] = area_ratio_median([r for r in rows if r["recording"] == g])
     if len(per_rec) < len(rows):  # only meaningful when recordings group several frames
         summary["per_recording"] = per_rec
         summary["dice_mean_of_recordings"] = float(np.mean([v["dice_mean"] for v in per_rec.values()]))
