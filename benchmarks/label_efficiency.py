@@ -30,6 +30,9 @@ With one labelled recording the table also holds the labelled x held-out matrix 
 predicted / expert area and one outline scale per recording fitted to it
 (``label_scale`` in the summary): a net copies its recording's outline, and the
 masks' areas alone bound the Dice it can reach on another recording's labels.
+For every row, the table also splits the shortfall (``outline`` in the summary):
+Dice with each mask moved onto the expert's centroid, and also scaled to the
+expert's area (the outline's shape alone).
 
 ``--vessel-free DIR`` (``usseg-data vessel-free``) also scores the held-out
 recordings' vessel-free views (share with a vessel reported). ``--train-negatives``
@@ -347,19 +350,77 @@ def table_md(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def per_image_rows(run: Path, name: str) -> list[dict]:
+    """``run/name_per_image.csv`` (``usseg-eval segment``), numbers as floats."""
+    with open(run / f"{name}_per_image.csv", newline="") as f:
+        numeric = ("dice", "pred_px", "ref_px", "dice_centred", "dice_shape")
+        return [{**r, **{k: float(r[k]) for k in numeric if k in r}} for r in csv.DictReader(f)]
+
+
 def held_out_area_ratios(run: Path, name: str) -> dict[str, tuple[float, float]]:
     """Per held-out recording of ``run/name_per_image.csv``, over the frames with a labelled vessel: the median of
     the predicted over the expert's area (``usseg-eval segment``'s ``area_ratio_median``) and the mean of the
     Dice each frame's area ratio alone allows (``area_dice_bound``): the most that recording can score with masks
     of those sizes."""
-    with open(run / f"{name}_per_image.csv", newline="") as f:
-        rows = [{**r, "pred_px": float(r["pred_px"]), "ref_px": float(r["ref_px"])} for r in csv.DictReader(f)]
+    rows = per_image_rows(run, name)
     out = {}
     for rec in sorted({r["recording"] for r in rows}):
         mine = [r for r in rows if r["recording"] == rec]
         bounds = [area_dice_bound(r["pred_px"] / r["ref_px"]) for r in mine if r["ref_px"] > 0]
         out[rec] = (area_ratio_median(mine), float(np.mean(bounds)) if bounds else float("nan"))
     return out
+
+
+OUTLINE_PARTS = ("dice", "dice_centred", "dice_shape", "area_bound")
+
+
+def held_out_outline_parts(run: Path, name: str) -> dict[str, float] | None:
+    """Means over the held-out recordings (each the mean over its frames with a labelled vessel) of the Dice, the
+    Dice with each mask moved onto the expert's centroid, also scaled to its area (the outline's shape alone;
+    ``usseg.metrics.outline_dice``), and the Dice the areas alone allow. None for a CSV written before
+    ``usseg-eval segment`` reported the first two."""
+    rows = [r for r in per_image_rows(run, name) if r["ref_px"] > 0]
+    if not rows or "dice_shape" not in rows[0]:
+        return None
+    for r in rows:
+        r["area_bound"] = area_dice_bound(r["pred_px"] / r["ref_px"])
+    recs = sorted({r["recording"] for r in rows})
+    return {
+        k: float(np.mean([np.mean([r[k] for r in rows if r["recording"] == rec]) for rec in recs]))
+        for k in OUTLINE_PARTS
+    }
+
+
+def outline_report(results: list[dict], out: Path, name: str) -> tuple[list[dict], str]:
+    """Per (init, experiment, count), the mean over choices of ``held_out_outline_parts``: how much of the
+    shortfall is where and how large the nets draw the lumen against the labels, and how much its shape."""
+    report = []
+    for init, exp, count in sorted({(r["init"], r["experiment"], r["count"]) for r in results}):
+        parts = [
+            held_out_outline_parts(out / "runs" / f"{init}_{r['id']}", name)
+            for r in results
+            if (r["init"], r["experiment"], r["count"]) == (init, exp, count)
+            and (out / "runs" / f"{init}_{r['id']}" / f"{name}_per_image.csv").is_file()
+        ]
+        got = [p for p in parts if p is not None]
+        if got:
+            means = {k: float(np.mean([p[k] for p in got])) for k in OUTLINE_PARTS}
+            report.append({"init": init, "experiment": exp, "count": count, "runs": len(got), **means})
+    if not report:
+        return [], ""
+    lines = [
+        "\nWhere the Dice is lost (frames with a labelled vessel; mean of held-out recordings, mean over choices): "
+        "the nets' masks as drawn, moved onto the expert's centroid, also scaled to the expert's area (the outline's "
+        "shape alone), and the most the masks' areas alone allow\n",
+        "| labels | init | runs | Dice | centred | centred and scaled: shape alone | areas alone allow |",
+        "|---|---|---|---|---|---|---|",
+        *[
+            f"| {r['count']} {r['experiment'] if r['count'] > 1 else r['experiment'][:-1]} | {r['init']} | {r['runs']} "
+            f"| {r['dice']:.3f} | {r['dice_centred']:.3f} | {r['dice_shape']:.3f} | {r['area_bound']:.3f} |"
+            for r in report
+        ],
+    ]
+    return report, "\n".join(lines) + "\n"
 
 
 def fit_label_scales(ratios: dict[tuple[str, str], float]) -> tuple[dict[str, float], float]:
@@ -663,8 +724,9 @@ def main(argv: list[str]) -> int:
     suffix = "_mirror" if a.mirror else ""
     outs = [a.out / f"summary{suffix}.json", a.out / f"table{suffix}.md", a.out / f"label_efficiency{suffix}.png"]
     summary["label_scale"], scale_md = label_scale_report(list(done.values()), a.out, f"heldout{suffix}")
+    summary["outline"], outline_md = outline_report(list(done.values()), a.out, f"heldout{suffix}")
     atomic_write_json(outs[0], summary)
-    atomic_write_text(outs[1], table_md(rows) + scale_md)
+    atomic_write_text(outs[1], table_md(rows) + scale_md + outline_md)
     plot(rows, outs[2])
     print(table_md(rows) + "-> " + ", ".join(map(str, outs)))
     return 0

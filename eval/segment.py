@@ -36,7 +36,7 @@ from usseg.cli_util import UsageError
 from usseg.dataset import DatasetIndex, load_pair, natural_key, open_dataset
 from usseg.grouping import recording_of
 from usseg.inference import PresenceRule, SegmentationModel
-from usseg.metrics import score_frame, summarise
+from usseg.metrics import outline_dice, score_frame, summarise
 from usseg.outputs import check_file_writable, check_folder_writable, finite_or_null, writing
 
 
@@ -234,12 +234,15 @@ def score_frames(
         spacing_source.add(src)
         s = score_frame(seg.mask, ref, sp)
         scores.append(s)
+        centred, shape = outline_dice(seg.mask, ref)
         rows.append(
             {
                 "name": name,
                 "recording": groups[name],
                 **s.to_dict(),
                 "dice_all_blobs": score_frame(seg.all_blobs_mask, ref, sp).dice,
+                "dice_centred": centred,
+                "dice_shape": shape,
                 "n_blobs": seg.n_blobs,
                 "ref_vessel": bool(ref.any()),
                 "pred_vessel": seg.found,
@@ -263,6 +266,7 @@ def summarise_run(
         **summarise(scores),
         "dice_all_blobs_mean": float(np.mean([r["dice_all_blobs"] for r in rows])),
         "area_ratio_median": area_ratio_median(rows),
+        **outline_means(rows),
         **presence_rates(rows),
         "presence_rule": asdict(model.presence),
         "latency_ms_median": float(np.median(lat)),
@@ -283,6 +287,7 @@ def summarise_run(
         per_rec[g] = {
             **{k: su[k] for k in ("n_images", "dice_mean", "dice_sd", "iou_mean", "hd95_mm_mean", "assd_mm_mean")},
             "area_ratio_median": area_ratio_median([rows[k] for k in mine]),
+            **outline_means([rows[k] for k in mine]),
         }
     if len(per_rec) < len(rows):  # only meaningful when recordings group several frames
         summary["per_recording"] = per_rec
@@ -296,6 +301,18 @@ def area_ratio_median(rows: list[dict]) -> float:
     labelled vessels."""
     ratios = [r["pred_px"] / r["ref_px"] for r in rows if r["ref_px"] > 0]
     return float(np.median(ratios)) if ratios else float("nan")
+
+
+def outline_means(rows: list[dict]) -> dict[str, float]:
+    """Over the frames with a labelled vessel, the mean Dice with each mask moved onto the expert's centroid
+    (``dice_centred_mean``) and also scaled to its area (``dice_shape_mean``): against ``dice_mean``, how much of
+    the shortfall is where and how large the lumen is drawn, which differs between annotators, and how much its
+    shape (``usseg.metrics.outline_dice``). NaN without labelled vessels."""
+    mine = [r for r in rows if r["ref_px"] > 0]
+    return {
+        f"{k}_mean": float(np.mean([r[k] for r in mine])) if mine else float("nan")
+        for k in ("dice_centred", "dice_shape")
+    }
 
 
 def overlay_tiles(model: SegmentationModel, index: DatasetIndex, rows: list[dict], prev_of: dict, ratio: float) -> list:

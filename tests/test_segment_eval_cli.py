@@ -124,14 +124,16 @@ def test_segment_tracks_the_vessel_within_a_recording(eval_cli, tmp_path):
 def test_segment_reports_how_much_larger_than_the_labels_the_model_draws(eval_cli, tmp_path):
     """Every frame holds one dark disc of radius 12 px, which the hand-made model marks exactly. In recording
     'tight' the expert drew a radius-8 disc inside it, in 'exact' the whole disc: the model draws (12/8)^2 = 2.25
-    times the labelled area in the first and the labelled area in the second, per recording and as a median."""
+    times the labelled area in the first and the labelled area in the second, per recording and as a median. In
+    'shifted' the expert drew the whole disc 5 px to the right: the shortfall is where the mask lies, and the
+    outline's shape is right in all three."""
     import csv as _csv
 
     from usseg.dataset import write_frame
 
     rng = np.random.default_rng(1)
     root, rows = tmp_path / "rec", []
-    for rec, label_r in (("tight", 8), ("exact", 12)):
+    for rec, label_r, shift in (("tight", 8, 0), ("exact", 12, 0), ("shifted", 12, 5)):
         for i in range(3):
             h, w = 64, 96
             img = np.clip(70 + 45 * rng.rayleigh(1.0, (h, w)), 0, 255).astype(np.uint8)
@@ -140,7 +142,7 @@ def test_segment_reports_how_much_larger_than_the_labels_the_model_draws(eval_cl
             cv2.circle(dark, centre, 12, 1, -1)
             img[dark > 0] = 12
             mask = np.zeros((h, w), np.uint8)
-            cv2.circle(mask, centre, label_r, 1, -1)
+            cv2.circle(mask, (centre[0] + shift, centre[1]), label_r, 1, -1)
             write_frame(root, f"{rec}_slice_{i}", img, mask)
             rows.append({"file": f"{rec}_slice_{i}.png", "sequence": rec})
     with open(root / "manifest.csv", "w", newline="") as f:
@@ -153,4 +155,8 @@ def test_segment_reports_how_much_larger_than_the_labels_the_model_draws(eval_cl
     res = json.loads(out.read_text())
     assert abs(res["per_recording"]["tight"]["area_ratio_median"] - 2.25) < 0.1
     assert abs(res["per_recording"]["exact"]["area_ratio_median"] - 1.0) < 0.03
-    assert 1.0 < res["area_ratio_median"] < 2.25
+    assert abs(res["area_ratio_median"] - 1.0) < 0.03  # a median: six of the nine frames are drawn to size
+    tight, exact, shifted = (res["per_recording"][k] for k in ("tight", "exact", "shifted"))
+    assert abs(tight["dice_centred_mean"] - tight["dice_mean"]) < 0.03 and tight["dice_mean"] < 0.7
+    assert shifted["dice_mean"] < 0.8 and shifted["dice_centred_mean"] > 0.95
+    assert min(v["dice_shape_mean"] for v in (tight, exact, shifted)) > 0.95

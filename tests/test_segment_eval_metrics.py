@@ -5,7 +5,7 @@ import math
 import cv2
 import numpy as np
 
-from usseg.metrics import batch_dice, dice_iou, hd95_assd, score_frame, summarise
+from usseg.metrics import batch_dice, dice_iou, hd95_assd, outline_dice, score_frame, summarise
 
 
 def disc(c, r, shape=(100, 100)):
@@ -50,3 +50,18 @@ def test_batch_dice_matches_frame_dice():
     b = np.stack([disc((55, 50), 20), np.zeros((100, 100), np.uint8)])
     bd = batch_dice(a, b)
     assert math.isclose(bd[0], dice_iou(a[0], b[0])[0]) and bd[1] == 1.0
+
+
+def test_outline_dice_separates_where_and_how_large_a_mask_is_from_its_shape():
+    ref = disc((100, 100), 30, (200, 200))
+    moved_larger = disc((110, 92), 36, (200, 200))  # the right shape, off by (10, -8) px and 1.44x the area
+    centred, shape = outline_dice(moved_larger, ref)
+    assert dice_iou(moved_larger, ref)[0] < 0.8
+    assert abs(centred - 2 * 30**2 / (30**2 + 36**2)) < 0.01  # only the size is wrong once it is centred
+    assert shape > 0.98
+    flat = np.zeros((200, 200), np.uint8)  # the same area as ref but squashed: only its shape is wrong
+    cv2.ellipse(flat, (100, 100), (42, 21), 0, 0, 360, 1, -1)
+    centred, shape = outline_dice(flat, ref)
+    assert abs(shape - dice_iou(flat, ref)[0]) < 0.01 and shape < 0.9
+    assert outline_dice(np.zeros_like(ref), ref) == (0.0, 0.0)
+    assert outline_dice(np.zeros_like(ref), np.zeros_like(ref)) == (1.0, 1.0)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import cv2
 import numpy as np
 from scipy import ndimage
 
@@ -84,6 +85,24 @@ def score_frame(pred: np.ndarray, ref: np.ndarray, spacing_mm: tuple[float, floa
     hd, asd = hd95_assd(pred, ref, spacing_mm)
     p_px, r_px = int((np.asarray(pred) > 0).sum()), int((np.asarray(ref) > 0).sum())
     return FrameScores(d, j, hd, asd, p_px == 0 and r_px == 0, p_px, r_px)
+
+
+def outline_dice(pred: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
+    """(Dice with ``pred`` moved so that its centroid is ``ref``'s, the same and also scaled about that centroid to
+    ``ref``'s area): what a mask would score if only its outline's shape were wrong, so a shortfall can be split into
+    where the mask lies, how large it is drawn (annotators differ in both) and its shape. Both empty: (1, 1); one
+    empty: (0, 0)."""
+    p, r = np.asarray(pred) > 0, np.asarray(ref) > 0
+    if not p.any() or not r.any():
+        return (1.0, 1.0) if not p.any() and not r.any() else (0.0, 0.0)
+    (pv, pu), (rv, ru) = (tuple(float(x) for x in np.argwhere(m).mean(0)) for m in (p, r))
+    scale = float(np.sqrt(r.sum() / p.sum()))
+
+    def placed(s: float) -> np.ndarray:  # scale by s about pred's centroid, then move that centroid onto ref's
+        warp = np.array([[s, 0.0, ru - s * pu], [0.0, s, rv - s * pv]], np.float32)
+        return cv2.warpAffine(p.astype(np.float32), warp, p.shape[::-1], flags=cv2.INTER_LINEAR) > 0.5
+
+    return dice_iou(placed(1.0), r)[0], dice_iou(placed(scale), r)[0]
 
 
 def summarise(scores: list[FrameScores]) -> dict:
