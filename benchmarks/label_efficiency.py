@@ -31,8 +31,9 @@ predicted / expert area and one outline scale per recording fitted to it
 (``label_scale`` in the summary): a net copies its recording's outline, and the
 masks' areas alone bound the Dice it can reach on another recording's labels.
 For every row, the table also splits the shortfall (``outline`` in the summary):
-Dice with each mask moved onto the expert's centroid, and also scaled to the
-expert's area (the outline's shape alone).
+Dice with each mask moved onto the expert's centroid, also scaled to the expert's
+area (the outline's shape alone), and with each held-out recording's masks scaled
+by one factor (as if its labels were drawn at the net's outline size).
 
 ``--vessel-free DIR`` (``usseg-data vessel-free``) also scores the held-out
 recordings' vessel-free views (share with a vessel reported). ``--train-negatives``
@@ -371,29 +372,40 @@ def held_out_area_ratios(run: Path, name: str) -> dict[str, tuple[float, float]]
     return out
 
 
-OUTLINE_PARTS = ("dice", "dice_centred", "dice_shape", "area_bound")
+OUTLINE_PARTS = ("dice", "dice_centred", "dice_shape", "dice_rescaled", "area_bound")
 
 
 def held_out_outline_parts(run: Path, name: str) -> dict[str, float] | None:
     """Means over the held-out recordings (each the mean over its frames with a labelled vessel) of the Dice, the
     Dice with each mask moved onto the expert's centroid, also scaled to its area (the outline's shape alone;
-    ``usseg.metrics.outline_dice``), and the Dice the areas alone allow. None for a CSV written before
-    ``usseg-eval segment`` reported the first two."""
+    ``usseg.metrics.outline_dice``), with each recording's masks scaled by one factor (``usseg-eval segment``'s
+    ``dice_rescaled``: as if that recording's labels were drawn at the net's outline size), and the Dice the areas
+    alone allow; with the worst recording's Dice as drawn and rescaled (``*_worst``). None for a CSV written before
+    ``usseg-eval segment`` reported them."""
     rows = [r for r in per_image_rows(run, name) if r["ref_px"] > 0]
-    if not rows or "dice_shape" not in rows[0]:
+    if not rows or "dice_rescaled" not in rows[0]:
         return None
     for r in rows:
         r["area_bound"] = area_dice_bound(r["pred_px"] / r["ref_px"])
-    recs = sorted({r["recording"] for r in rows})
-    return {
-        k: float(np.mean([np.mean([r[k] for r in rows if r["recording"] == rec]) for rec in recs]))
+        r["dice_rescaled"] = float(r["dice_rescaled"])
+    by_rec = {
+        k: [
+            float(np.mean([r[k] for r in rows if r["recording"] == rec]))
+            for rec in sorted({r["recording"] for r in rows})
+        ]
         for k in OUTLINE_PARTS
+    }
+    return {
+        **{k: float(np.mean(v)) for k, v in by_rec.items()},
+        "dice_worst": min(by_rec["dice"]),
+        "dice_rescaled_worst": min(by_rec["dice_rescaled"]),
     }
 
 
 def outline_report(results: list[dict], out: Path, name: str) -> tuple[list[dict], str]:
-    """Per (init, experiment, count), the mean over choices of ``held_out_outline_parts``: how much of the
-    shortfall is where and how large the nets draw the lumen against the labels, and how much its shape."""
+    """Per (init, experiment, count), the mean over choices of ``held_out_outline_parts`` (the worst: over choices
+    too): how much of the shortfall is where and how large the nets draw the lumen against the labels, and how
+    much its shape."""
     report = []
     for init, exp, count in sorted({(r["init"], r["experiment"], r["count"]) for r in results}):
         parts = [
@@ -405,18 +417,23 @@ def outline_report(results: list[dict], out: Path, name: str) -> tuple[list[dict
         got = [p for p in parts if p is not None]
         if got:
             means = {k: float(np.mean([p[k] for p in got])) for k in OUTLINE_PARTS}
-            report.append({"init": init, "experiment": exp, "count": count, "runs": len(got), **means})
+            worst = {k: min(p[k] for p in got) for k in ("dice_worst", "dice_rescaled_worst")}
+            report.append({"init": init, "experiment": exp, "count": count, "runs": len(got), **means, **worst})
     if not report:
         return [], ""
     lines = [
-        "\nWhere the Dice is lost (frames with a labelled vessel; mean of held-out recordings, mean over choices): "
-        "the nets' masks as drawn, moved onto the expert's centroid, also scaled to the expert's area (the outline's "
-        "shape alone), and the most the masks' areas alone allow\n",
-        "| labels | init | runs | Dice | centred | centred and scaled: shape alone | areas alone allow |",
-        "|---|---|---|---|---|---|---|",
+        "\nWhere the Dice is lost (frames with a labelled vessel; mean of held-out recordings, mean over choices, "
+        "worst recording of any choice): the nets' masks as drawn, moved onto the expert's centroid, also scaled "
+        "to the expert's area (the outline's shape alone), each held-out recording's masks scaled by one factor "
+        "(as if its labels were drawn at the net's outline size: this reads the labels), and the most the masks' "
+        "areas alone allow\n",
+        "| labels | init | runs | Dice (worst) | centred | centred and scaled: shape alone | one size per recording (worst) "
+        "| areas alone allow |",
+        "|---|---|---|---|---|---|---|---|",
         *[
             f"| {r['count']} {r['experiment'] if r['count'] > 1 else r['experiment'][:-1]} | {r['init']} | {r['runs']} "
-            f"| {r['dice']:.3f} | {r['dice_centred']:.3f} | {r['dice_shape']:.3f} | {r['area_bound']:.3f} |"
+            f"| {r['dice']:.3f} ({r['dice_worst']:.3f}) | {r['dice_centred']:.3f} | {r['dice_shape']:.3f} "
+            f"| {r['dice_rescaled']:.3f} ({r['dice_rescaled_worst']:.3f}) | {r['area_bound']:.3f} |"
             for r in report
         ],
     ]

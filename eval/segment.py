@@ -36,7 +36,7 @@ from usseg.cli_util import UsageError
 from usseg.dataset import DatasetIndex, load_pair, natural_key, open_dataset
 from usseg.grouping import recording_of
 from usseg.inference import PresenceRule, SegmentationModel
-from usseg.metrics import outline_dice, score_frame, summarise
+from usseg.metrics import dice_iou, outline_dice, placed, score_frame, summarise
 from usseg.outputs import check_file_writable, check_folder_writable, finite_or_null, writing
 
 
@@ -219,6 +219,7 @@ def score_frames(
     rows, scores = [], []
     prev_of: dict[str, tuple | None] = {}
     spacing_source = set()
+    crops: dict[str, tuple] = {}  # the masks of frames with a labelled vessel, for the second look at each recording
     prev, prev_group = None, None
     for name in tqdm(names, desc="segment", disable=not progress, mininterval=2):
         image, ref = load_pair(index, name)
@@ -235,6 +236,8 @@ def score_frames(
         s = score_frame(seg.mask, ref, sp)
         scores.append(s)
         centred, shape = outline_dice(seg.mask, ref)
+        if ref.any() and seg.mask.any():
+            crops[name] = crop_of(seg.mask)
         rows.append(
             {
                 "name": name,
@@ -254,7 +257,43 @@ def score_frames(
         if save_masks is not None:
             with writing(Path(save_masks) / f"{name}.png", "the evaluation stopped"):
                 atomic_write_png(Path(save_masks) / f"{name}.png", seg.mask * 255)
+    add_dice_at_recording_scale(rows, crops, index)
     return rows, scores, prev_of, spacing_source
+
+
+def crop_of(mask: np.ndarray) -> tuple:
+    """A small copy of a binary mask: (row, column of its box, the box's bits, the box's shape, the frame's shape)."""
+    rs, cs = np.nonzero(mask)
+    box = np.asarray(mask[rs.min() : rs.max() + 1, cs.min() : cs.max() + 1]) > 0
+    return int(rs.min()), int(cs.min()), np.packbits(box), box.shape, np.asarray(mask).shape
+
+
+def mask_of(crop: tuple) -> np.ndarray:
+    r0, c0, bits, box_hw, frame_hw = crop
+    out = np.zeros(frame_hw, bool)
+    n = box_hw[0] * box_hw[1]
+    out[r0 : r0 + box_hw[0], c0 : c0 + box_hw[1]] = np.unpackbits(bits)[:n].reshape(box_hw).astype(bool)
+    return out
+
+
+def add_dice_at_recording_scale(rows: list[dict], crops: dict[str, tuple], index: DatasetIndex) -> None:
+    """``dice_rescaled`` in every row with a labelled vessel: the Dice with each mask scaled about its centroid by
+    one factor per recording, the one that brings the recording's median area ratio to 1. That is what the model
+    would score had the recording's labels been drawn at the model's outline size: a diagnostic that reads the
+    labels (no model could do it), for telling an annotator's outline convention from the model's errors."""
+    for rec in sorted({r["recording"] for r in rows}):
+        mine = [r for r in rows if r["recording"] == rec and r["ref_px"] > 0]
+        if not mine:
+            continue
+        factor = 1.0 / float(np.sqrt(area_ratio_median(mine))) if area_ratio_median(mine) > 0 else 1.0
+        for r in mine:
+            r["dice_rescaled"] = (
+                dice_iou(placed(mask_of(crops[r["name"]]), factor), load_pair(index, r["name"])[1])[0]
+                if r["name"] in crops
+                else 0.0
+            )
+    for r in rows:
+        r.setdefault("dice_rescaled", float("nan"))
 
 
 def summarise_run(
@@ -305,13 +344,14 @@ def area_ratio_median(rows: list[dict]) -> float:
 
 def outline_means(rows: list[dict]) -> dict[str, float]:
     """Over the frames with a labelled vessel, the mean Dice with each mask moved onto the expert's centroid
-    (``dice_centred_mean``) and also scaled to its area (``dice_shape_mean``): against ``dice_mean``, how much of
-    the shortfall is where and how large the lumen is drawn, which differs between annotators, and how much its
-    shape (``usseg.metrics.outline_dice``). NaN without labelled vessels."""
+    (``dice_centred_mean``), also scaled to its area (``dice_shape_mean``), and with the recording's masks scaled
+    by one factor (``dice_rescaled_mean``, ``add_dice_at_recording_scale``): against ``dice_mean``, how much of the
+    shortfall is where and how large the lumen is drawn, which differs between annotators, and how much its shape
+    (``usseg.metrics.outline_dice``). NaN without labelled vessels."""
     mine = [r for r in rows if r["ref_px"] > 0]
     return {
         f"{k}_mean": float(np.mean([r[k] for r in mine])) if mine else float("nan")
-        for k in ("dice_centred", "dice_shape")
+        for k in ("dice_centred", "dice_shape", "dice_rescaled")
     }
 
 

@@ -126,7 +126,8 @@ def test_segment_reports_how_much_larger_than_the_labels_the_model_draws(eval_cl
     'tight' the expert drew a radius-8 disc inside it, in 'exact' the whole disc: the model draws (12/8)^2 = 2.25
     times the labelled area in the first and the labelled area in the second, per recording and as a median. In
     'shifted' the expert drew the whole disc 5 px to the right: the shortfall is where the mask lies, and the
-    outline's shape is right in all three."""
+    outline's shape is right in all three; scaled by one factor per recording, 'tight' scores as if labelled to size.
+    """
     import csv as _csv
 
     from usseg.dataset import write_frame
@@ -160,3 +161,7 @@ def test_segment_reports_how_much_larger_than_the_labels_the_model_draws(eval_cl
     assert abs(tight["dice_centred_mean"] - tight["dice_mean"]) < 0.03 and tight["dice_mean"] < 0.7
     assert shifted["dice_mean"] < 0.8 and shifted["dice_centred_mean"] > 0.95
     assert min(v["dice_shape_mean"] for v in (tight, exact, shifted)) > 0.95
+    # one factor per recording mends a recording whose labels are drawn smaller, not one whose labels are moved
+    assert tight["dice_rescaled_mean"] > 0.95 and abs(shifted["dice_rescaled_mean"] - shifted["dice_mean"]) < 0.02
+    with open(tmp_path / "seg_per_image.csv", newline="") as f:
+        assert {"dice_centred", "dice_shape", "dice_rescaled"} <= set(next(_csv.DictReader(f)))

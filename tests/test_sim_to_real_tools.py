@@ -139,18 +139,19 @@ def test_label_efficiency_finds_each_recordings_outline_scale(tmp_path):
 
 
 def test_label_efficiency_splits_the_shortfall_into_placement_size_and_shape(tmp_path):
-    """Per row of the table, the mean over choices of the held-out recordings' mean Dice as drawn, centred and also
-    scaled (usseg-eval's per-image columns), and of the area bound; each recording counts once however many frames
-    it has, frames without a labelled vessel not at all, and a run scored before the columns existed is left out."""
+    """Per row of the table, the mean over choices of the held-out recordings' mean Dice as drawn, centred, also
+    scaled, and at one size per recording (usseg-eval's per-image columns), and of the area bound, with the worst
+    recording as drawn and rescaled; each recording counts once however many frames it has, frames without a
+    labelled vessel not at all, and a run scored before the columns existed is left out."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import label_efficiency as le
 
-    head = "name,recording,dice,pred_px,ref_px,dice_centred,dice_shape"
+    head = "name,recording,dice,pred_px,ref_px,dice_centred,dice_shape,dice_rescaled"
     csvs = {
-        "rec1_a": [head, "x1,B,0.80,1250,1000,0.85,0.95", "x2,B,0.90,1000,1000,0.90,0.90", "y1,C,0.70,800,1000,0.80,0.90",
-                   "y2,C,1.0,0,0,1.0,1.0"],
-        "rec1_b": [head, "z1,A,0.90,1000,1000,0.92,0.96"],
-        "rec1_old": ["name,recording,dice,pred_px,ref_px", "w1,A,0.1,1000,1000"],
+        "rec1_a": [head, "x1,B,0.80,1250,1000,0.85,0.95,0.90", "x2,B,0.90,1000,1000,0.90,0.90,0.92",
+                   "y1,C,0.70,800,1000,0.80,0.90,0.86", "y2,C,1.0,0,0,1.0,1.0,nan"],
+        "rec1_b": [head, "z1,A,0.90,1000,1000,0.92,0.96,0.93"],
+        "rec1_old": ["name,recording,dice,pred_px,ref_px,dice_centred,dice_shape", "w1,A,0.1,1000,1000,0.2,0.3"],
     }  # fmt: skip
     results = []
     for rid, lines in csvs.items():
@@ -166,7 +167,9 @@ def test_label_efficiency_splits_the_shortfall_into_placement_size_and_shape(tmp
     assert row["dice_shape"] == pytest.approx(((0.925 + 0.90) / 2 + 0.96) / 2)
     bound_a = ((2 / 2.25 + 1.0) / 2 + 1.6 / 1.8) / 2  # run a: B's two frames (1.25x, 1x), C's one (0.8x)
     assert row["area_bound"] == pytest.approx((bound_a + 1.0) / 2)
-    assert f"| 1 recording | pretrained | 2 | {row['dice']:.3f} |" in md, md
+    assert row["dice_rescaled"] == pytest.approx(((0.91 + 0.86) / 2 + 0.93) / 2)
+    assert (row["dice_worst"], row["dice_rescaled_worst"]) == (pytest.approx(0.70), pytest.approx(0.86))
+    assert f"| 1 recording | pretrained | 2 | {row['dice']:.3f} (0.700) |" in md, md
 
 
 def test_recipe_refuses_fewer_frames_than_a_batch_before_simulating(tmp_path):

@@ -87,6 +87,15 @@ def score_frame(pred: np.ndarray, ref: np.ndarray, spacing_mm: tuple[float, floa
     return FrameScores(d, j, hd, asd, p_px == 0 and r_px == 0, p_px, r_px)
 
 
+def placed(mask: np.ndarray, scale: float = 1.0, centre_uv: tuple[float, float] | None = None) -> np.ndarray:
+    """``mask`` scaled by ``scale`` (linear) about its centroid, and that centroid moved to ``centre_uv`` if given."""
+    m = np.asarray(mask) > 0
+    v, u = (float(x) for x in np.argwhere(m).mean(0))
+    cu, cv = (u, v) if centre_uv is None else centre_uv
+    warp = np.array([[scale, 0.0, cu - scale * u], [0.0, scale, cv - scale * v]], np.float32)
+    return cv2.warpAffine(m.astype(np.float32), warp, m.shape[::-1], flags=cv2.INTER_LINEAR) > 0.5
+
+
 def outline_dice(pred: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
     """(Dice with ``pred`` moved so that its centroid is ``ref``'s, the same and also scaled about that centroid to
     ``ref``'s area): what a mask would score if only its outline's shape were wrong, so a shortfall can be split into
@@ -95,14 +104,9 @@ def outline_dice(pred: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
     p, r = np.asarray(pred) > 0, np.asarray(ref) > 0
     if not p.any() or not r.any():
         return (1.0, 1.0) if not p.any() and not r.any() else (0.0, 0.0)
-    (pv, pu), (rv, ru) = (tuple(float(x) for x in np.argwhere(m).mean(0)) for m in (p, r))
+    rv, ru = (float(x) for x in np.argwhere(r).mean(0))
     scale = float(np.sqrt(r.sum() / p.sum()))
-
-    def placed(s: float) -> np.ndarray:  # scale by s about pred's centroid, then move that centroid onto ref's
-        warp = np.array([[s, 0.0, ru - s * pu], [0.0, s, rv - s * pv]], np.float32)
-        return cv2.warpAffine(p.astype(np.float32), warp, p.shape[::-1], flags=cv2.INTER_LINEAR) > 0.5
-
-    return dice_iou(placed(1.0), r)[0], dice_iou(placed(scale), r)[0]
+    return dice_iou(placed(p, 1.0, (ru, rv)), r)[0], dice_iou(placed(p, scale, (ru, rv)), r)[0]
 
 
 def summarise(scores: list[FrameScores]) -> dict:
