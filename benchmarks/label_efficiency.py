@@ -354,7 +354,7 @@ def table_md(rows: list[dict]) -> str:
 def per_image_rows(run: Path, name: str) -> list[dict]:
     """``run/name_per_image.csv`` (``usseg-eval segment``), numbers as floats."""
     with open(run / f"{name}_per_image.csv", newline="") as f:
-        numeric = ("dice", "pred_px", "ref_px", "dice_centred", "dice_shape")
+        numeric = ("dice", "pred_px", "ref_px", "dice_centred", "dice_shape", "dice_rescaled")
         return [{**r, **{k: float(r[k]) for k in numeric if k in r}} for r in csv.DictReader(f)]
 
 
@@ -387,7 +387,6 @@ def held_out_outline_parts(run: Path, name: str) -> dict[str, float] | None:
         return None
     for r in rows:
         r["area_bound"] = area_dice_bound(r["pred_px"] / r["ref_px"])
-        r["dice_rescaled"] = float(r["dice_rescaled"])
     by_rec = {
         k: [
             float(np.mean([r[k] for r in rows if r["recording"] == rec]))

@@ -285,7 +285,8 @@ def add_dice_at_recording_scale(rows: list[dict], crops: dict[str, tuple], index
         mine = [r for r in rows if r["recording"] == rec and r["ref_px"] > 0]
         if not mine:
             continue
-        factor = 1.0 / float(np.sqrt(area_ratio_median(mine))) if area_ratio_median(mine) > 0 else 1.0
+        ratio = area_ratio_median(mine)
+        factor = 1.0 / float(np.sqrt(ratio)) if ratio > 0 else 1.0  # most frames missed: nothing to scale
         for r in mine:
             r["dice_rescaled"] = (
                 dice_iou(placed(mask_of(crops[r["name"]]), factor), load_pair(index, r["name"])[1])[0]
