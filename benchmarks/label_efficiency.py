@@ -387,13 +387,8 @@ def held_out_outline_parts(run: Path, name: str) -> dict[str, float] | None:
         return None
     for r in rows:
         r["area_bound"] = area_dice_bound(r["pred_px"] / r["ref_px"])
-    by_rec = {
-        k: [
-            float(np.mean([r[k] for r in rows if r["recording"] == rec]))
-            for rec in sorted({r["recording"] for r in rows})
-        ]
-        for k in OUTLINE_PARTS
-    }
+    recs = sorted({r["recording"] for r in rows})
+    by_rec = {k: [float(np.mean([r[k] for r in rows if r["recording"] == rec])) for rec in recs] for k in OUTLINE_PARTS}
     return {
         **{k: float(np.mean(v)) for k, v in by_rec.items()},
         "dice_worst": min(by_rec["dice"]),

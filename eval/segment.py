@@ -219,7 +219,7 @@ def score_frames(
     rows, scores = [], []
     prev_of: dict[str, tuple | None] = {}
     spacing_source = set()
-    crops: dict[str, tuple] = {}  # the masks of frames with a labelled vessel, for the second look at each recording
+    crops: dict[str, tuple] = {}  # (mask, label) of frames with both, kept small for the second look at each recording
     prev, prev_group = None, None
     for name in tqdm(names, desc="segment", disable=not progress, mininterval=2):
         image, ref = load_pair(index, name)
@@ -237,7 +237,7 @@ def score_frames(
         scores.append(s)
         centred, shape = outline_dice(seg.mask, ref)
         if ref.any() and seg.mask.any():
-            crops[name] = crop_of(seg.mask)
+            crops[name] = (crop_of(seg.mask), crop_of(ref))
         rows.append(
             {
                 "name": name,
@@ -257,7 +257,7 @@ def score_frames(
         if save_masks is not None:
             with writing(Path(save_masks) / f"{name}.png", "the evaluation stopped"):
                 atomic_write_png(Path(save_masks) / f"{name}.png", seg.mask * 255)
-    add_dice_at_recording_scale(rows, crops, index)
+    add_dice_at_recording_scale(rows, crops)
     return rows, scores, prev_of, spacing_source
 
 
@@ -271,12 +271,11 @@ def crop_of(mask: np.ndarray) -> tuple:
 def mask_of(crop: tuple) -> np.ndarray:
     r0, c0, bits, box_hw, frame_hw = crop
     out = np.zeros(frame_hw, bool)
-    n = box_hw[0] * box_hw[1]
-    out[r0 : r0 + box_hw[0], c0 : c0 + box_hw[1]] = np.unpackbits(bits)[:n].reshape(box_hw).astype(bool)
+    out[r0 : r0 + box_hw[0], c0 : c0 + box_hw[1]] = np.unpackbits(bits, count=box_hw[0] * box_hw[1]).reshape(box_hw)
     return out
 
 
-def add_dice_at_recording_scale(rows: list[dict], crops: dict[str, tuple], index: DatasetIndex) -> None:
+def add_dice_at_recording_scale(rows: list[dict], crops: dict[str, tuple]) -> None:
     """``dice_rescaled`` in every row with a labelled vessel: the Dice with each mask scaled about its centroid by
     one factor per recording, the one that brings the recording's median area ratio to 1. That is what the model
     would score had the recording's labels been drawn at the model's outline size: a diagnostic that reads the
@@ -289,7 +288,7 @@ def add_dice_at_recording_scale(rows: list[dict], crops: dict[str, tuple], index
         factor = 1.0 / float(np.sqrt(ratio)) if ratio > 0 else 1.0  # most frames missed: nothing to scale
         for r in mine:
             r["dice_rescaled"] = (
-                dice_iou(placed(mask_of(crops[r["name"]]), factor), load_pair(index, r["name"])[1])[0]
+                dice_iou(placed(mask_of(crops[r["name"]][0]), factor), mask_of(crops[r["name"]][1]))[0]
                 if r["name"] in crops
                 else 0.0
             )
